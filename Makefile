@@ -1,0 +1,43 @@
+# Two commands are all anyone types: `make demo` (the main job) and `make test`.
+# Each first sets up what it needs (virtual environment, packages, detector model),
+# idempotently: a second run does nothing that is already done.
+
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+SARBOT := $(VENV)/bin/sarbot
+STAMP := $(VENV)/.sarbot-installed
+MODEL_STAMP := $(VENV)/.sarbot-models
+
+.PHONY: setup models demo test lint bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $@
+
+models: $(MODEL_STAMP)
+
+$(MODEL_STAMP): $(STAMP)
+	$(SARBOT) models install
+	@touch $@
+
+demo: setup models
+	$(SARBOT) demo
+
+# pytest exits 5 when it collected no test: that is not a failure of the suite.
+test: setup models
+	$(PY) -m pytest -q -ra $(PYTEST_ARGS); rc=$$?; if [ $$rc -eq 5 ]; then rc=0; fi; exit $$rc
+
+lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/mypy common services bench
+
+bench: setup models
+	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+clean:
+	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

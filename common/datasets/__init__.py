@@ -1,0 +1,1 @@
+"""Readers for recorded data sets (KITTI, CARMEN, ...): plain functions, no zenoh."""

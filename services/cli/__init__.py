@@ -1,0 +1,1 @@
+"""The ``sarbot`` command line."""

@@ -1,0 +1,56 @@
+"""``sarbot``: one entry point that dispatches to each tool's own ``main(argv)``.
+
+Tools are imported only when used, so ``sarbot schema`` does not load onnxruntime.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+#: command → (module:function, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("services.cli.run:main", "run one service: sarbot run SERVICE [options]"),
+    "router": ("services.router.service:main", "run this machine's zenoh router"),
+    "echo": ("services.cli.tools:echo", "print decoded samples of a key expression"),
+    "hz": ("services.cli.tools:hz", "message rate and bandwidth of a key expression"),
+    "get": ("services.cli.tools:get", "send a query and print the replies"),
+    "services": ("services.cli.tools:services", "alive services and their stats"),
+    "schema": ("services.cli.tools:schema", "JSON Schema of a message kind (or all kinds)"),
+}
+
+#: ``sarbot eval WHAT``
+EVALS: dict[str, str] = {}
+
+
+def _usage() -> str:
+    lines = ["usage: sarbot COMMAND [options]   (sarbot COMMAND --help for each)", "", "commands:"]
+    lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def _call(target: str, argv: list[str]) -> int:
+    module, _, func = target.partition(":")
+    rc = getattr(importlib.import_module(module), func)(argv)
+    return int(rc or 0)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    command, rest = argv[0], argv[1:]
+    if command not in COMMANDS:
+        print(f"sarbot: unknown command {command!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    try:
+        return _call(COMMANDS[command][0], rest)
+    except KeyboardInterrupt:
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""The zenoh router of one machine (robot or server)."""

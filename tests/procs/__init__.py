@@ -1,0 +1,1 @@
+"""Small real services used by the multi-process tests (they run as their own OS processes)."""

@@ -31,7 +31,9 @@ from pydantic_settings import (
 from common.keys import InvalidKey, check_id
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-_FILE_DATA: contextvars.ContextVar[dict[str, Any]] = contextvars.ContextVar("sarbot_file", default={})
+_FILE_DATA: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar(
+    "sarbot_file", default=None
+)
 #: Top-level sections of a shared config file that are not NodeSettings fields.
 SECTIONS = ("services", "up")
 
@@ -51,10 +53,10 @@ def _split_list(v: Any) -> Any:
 
 class _FileSource(PydanticBaseSettingsSource):
     def get_field_value(self, field: FieldInfo, field_name: str) -> tuple[Any, str, bool]:
-        return _FILE_DATA.get().get(field_name), field_name, False
+        return (_FILE_DATA.get() or {}).get(field_name), field_name, False
 
     def __call__(self) -> dict[str, Any]:
-        return dict(_FILE_DATA.get())
+        return dict(_FILE_DATA.get() or {})
 
 
 def read_config_file(path: Path) -> dict[str, Any]:
@@ -208,7 +210,8 @@ class NodeSettings(BaseSettings):
             put("connect/endpoints", [DEFAULT_ENDPOINT])
         if self.listen:
             put("listen/endpoints", self.listen)
-        if not file or "multicast_scouting" in self.model_fields_set:
+        in_file = json.loads(str(conf)).get("scouting", {}).get("multicast", {}).get("enabled")
+        if in_file is None or "multicast_scouting" in self.model_fields_set:
             put("scouting/multicast/enabled", self.multicast_scouting)
         if self.lease_ms is not None:
             put("transport/link/tx/lease", self.lease_ms)

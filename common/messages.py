@@ -11,12 +11,11 @@ from __future__ import annotations
 import base64
 import binascii
 import math
-import re
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 from pydantic_core import PydanticCustomError, core_schema
 
 #: Largest array a message may carry (elements), so an absurd shape is refused before
@@ -24,7 +23,6 @@ from pydantic_core import PydanticCustomError, core_schema
 MAX_ARRAY_ELEMENTS = 64 * 1024 * 1024
 
 ID_PATTERN = r"^[a-z0-9_-]+$"
-_ID_RE = re.compile(ID_PATTERN)
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]
@@ -105,7 +103,7 @@ class Array:
         if info.mode == "json":
             data: Any = base64.b64encode(np.ascontiguousarray(value).tobytes()).decode("ascii")
         elif value.flags.c_contiguous:
-            data = memoryview(value).cast("B") if value.size else b""
+            data = memoryview(value).cast("B") if value.size else b""  # type: ignore[arg-type]
         else:
             data = np.ascontiguousarray(value).tobytes()
         return {"dtype": value.dtype.name, "shape": list(value.shape), "data": data}
@@ -500,7 +498,7 @@ class PublicationStats(Model):
 class ServiceStats(Message):
     """Health of one running service, answered on ``sar/<robot>/stats/<service>``."""
 
-    service: str
+    service: str = Field(pattern=ID_PATTERN, max_length=64)
     pid: int
     uptime_s: float = Field(ge=0)
     subscriptions: list[SubscriptionStats] = Field(default_factory=list)
@@ -509,13 +507,6 @@ class ServiceStats(Message):
     query_errors: int = 0
     last_error: str | None = None
     extra: dict[str, float] = Field(default_factory=dict)
-
-    @field_validator("service")
-    @classmethod
-    def _service_id(cls, v: str) -> str:
-        if not _ID_RE.match(v):
-            raise ValueError(f"service name {v!r} must match {ID_PATTERN}")
-        return v
 
 
 def kind_of(name: str) -> type[Message]:

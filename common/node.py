@@ -318,7 +318,7 @@ class Queryable(_Worker):
         try:
             payload = query.payload.to_bytes() if query.payload is not None else None
             incoming = IncomingQuery(
-                key=key, parameters=dict(query.parameters), payload=payload,
+                key=key, parameters=dict(query.parameters), payload=payload,  # type: ignore[call-overload]
                 encoding=str(query.encoding) if query.encoding is not None else "",
                 _query=query,
             )

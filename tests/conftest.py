@@ -5,6 +5,7 @@ Every process a test starts is killed at teardown, even when the test fails.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -70,10 +71,8 @@ class Proc:
 
     def kill(self, sig: int = signal.SIGKILL) -> None:
         if self.p.poll() is None:
-            try:
+            with contextlib.suppress(ProcessLookupError):
                 os.killpg(self.p.pid, sig)
-            except ProcessLookupError:
-                pass
 
     def stop(self, timeout: float = 5.0) -> int | None:
         self.kill(signal.SIGTERM)
@@ -99,10 +98,8 @@ def procs() -> Iterator[Callable[..., Proc]]:
     for proc in started:
         proc.kill()
     for proc in started:
-        try:
+        with contextlib.suppress(subprocess.TimeoutExpired):
             proc.p.wait(5)
-        except subprocess.TimeoutExpired:
-            pass
 
 
 def python(module: str, *args: str) -> list[str]:

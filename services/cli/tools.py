@@ -17,7 +17,8 @@ from common import keys
 from common.codec import DecodeError, decode, kind_from_encoding
 from common.config import ConfigError, NodeSettings
 from common.messages import KINDS, Message, ServiceStats
-from common.node import GetReply, get as zget, iter_samples, open_session
+from common.node import GetReply, iter_samples, open_session
+from common.node import get as zget
 
 
 def _parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -197,7 +198,7 @@ def services(argv: list[str]) -> int:
     p = _parser("services", "Services alive now (liveliness tokens) with their stats.")
     p.add_argument("--timeout", type=float, default=2.0)
     args = p.parse_args(argv)
-    rows = []
+    rows: list[dict[str, Any]] = []
     with _session(args) as session:
         tokens = sorted(
             {str(r.ok.key_expr) for expr in (keys.all_alive(), keys.center_alive("*"))
@@ -207,9 +208,9 @@ def services(argv: list[str]) -> int:
             parts = token.split("/")
             robot, service = parts[1], parts[3]
             stats_key = keys.center_stats(service) if robot == keys.CENTER else keys.stats(robot, service)
-            st = _stats_of(zget(session, stats_key, ServiceStats, timeout=args.timeout))
+            found = _stats_of(zget(session, stats_key, ServiceStats, timeout=args.timeout))
             rows.append({"robot": robot, "service": service, "token": token,
-                         "stats": st.model_dump(mode="json") if st else None})
+                         "stats": found.model_dump(mode="json") if found else None})
     if args.json:
         print(json.dumps({"services": rows}))
         return 0
@@ -220,7 +221,7 @@ def services(argv: list[str]) -> int:
            f"{'BAD':>5} {'P50ms':>7} {'P99ms':>7}  LAST ERROR"
     print(head)
     for row in rows:
-        st = row["stats"]
+        st: dict[str, Any] | None = row["stats"]
         if st is None:
             print(f"{row['robot']:<10} {row['service']:<12} {'(no stats reply)':>7}")
             continue

@@ -180,7 +180,10 @@ class NodeSettings(BaseSettings):
             if unknown:
                 raise ConfigError(f"{config}: unknown setting(s) {', '.join(unknown)}")
             data = {k: v for k, v in raw.items() if k in NodeSettings.model_fields}
-            section = (raw.get("services") or {}).get(service or "", {}) or {}
+            if service in SECTIONS:
+                section = raw.get(service) or {}
+            else:
+                section = (raw.get("services") or {}).get(service or "", {}) or {}
             if not isinstance(section, dict):
                 raise ConfigError(f"{config}: services.{service} must be a mapping")
             data.update(section)

@@ -17,10 +17,33 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "get": ("services.cli.tools:get", "send a query and print the replies"),
     "services": ("services.cli.tools:services", "alive services and their stats"),
     "schema": ("services.cli.tools:schema", "JSON Schema of a message kind (or all kinds)"),
+    "replay": ("services.replay.cli:main", "inject a recording (KITTI, CARMEN, MCAP, sim:SCENE)"),
+    "record": ("services.record.cli:main", "record key expressions into an MCAP file"),
+    "info": ("services.record.cli:info", "summarize a recording"),
+    "sim": ("services.sim.cli:main", "render the synthetic disaster site"),
+    "models": ("services.vision.models:main", "install / verify the detector model"),
+    "eval": ("services.cli.main:evaluate", "accuracy: sarbot eval lidar|vision|fusion|scenarios"),
+    "query": ("services.center.cli:main", "query the control center (table or --json)"),
+    "outbox": ("services.uplink.cli:main", "pending and delivered reports of the uplink"),
+    "up": ("services.launcher.cli:main", "start every service of robot|server|all"),
+    "demo": ("services.launcher.demo:main", "the main job: everything locally on the synthetic site"),
+    "certs": ("services.cli.certs:main", "test CA, certificates and credentials for the secured link"),
 }
 
-#: ``sarbot eval WHAT``
-EVALS: dict[str, str] = {}
+#: ``sarbot eval WHAT`` → module:function
+EVALS: dict[str, str] = {
+    "lidar": "services.lidar.evaluate:main",
+    "vision": "services.vision.evaluate:main",
+    "fusion": "services.fusion.evaluate:main",
+    "scenarios": "services.fusion.evaluate:scenarios",
+}
+
+
+def evaluate(argv: list[str]) -> int:
+    if not argv or argv[0] not in EVALS:
+        print(f"usage: sarbot eval {{{'|'.join(EVALS)}}} [options]", file=sys.stderr)
+        return 2
+    return _call(EVALS[argv[0]], argv[1:])
 
 
 def _usage() -> str:

@@ -1,9 +1,10 @@
 """Typed messages that travel on the sarbot key space.
 
 Every kind is a pydantic v2 model with a ``header`` and a schema version. numpy array
-fields are declared with :class:`Array`, which checks dtype and shape on validation and
-serializes to ``{dtype, shape, data}`` (raw bytes on the msgpack wire, base64 in JSON), so
-large arrays never go through Python lists.
+fields are declared with :class:`Array`, which checks dtype and shape on validation. On the
+msgpack wire an array is ``{dtype, shape, buf}`` whose raw bytes travel as a bin after the
+body (see :mod:`common.codec`); in JSON it is ``{dtype, shape, data}`` with base64 data.
+Large arrays never go through Python lists.
 """
 
 from __future__ import annotations
@@ -30,6 +31,18 @@ Vec3 = tuple[float, float, float]
 Box2D = tuple[float, float, float, float]
 
 
+#: Validation/serialization context key under which the codec passes out-of-line array buffers.
+BUFFERS = "sarbot_buffers"
+
+
+def _buffer(buffers: list[memoryview] | None, index: Any) -> memoryview:
+    if buffers is None or not isinstance(index, int) or isinstance(index, bool):
+        raise ValueError("array refers to a buffer, but the message carries none")
+    if not 0 <= index < len(buffers):
+        raise ValueError(f"array refers to buffer {index}, the message carries {len(buffers)}")
+    return buffers[index]
+
+
 class Array:
     """Pydantic annotation for a numpy array with a fixed dtype and a shape pattern.
 
@@ -52,12 +65,12 @@ class Array:
                 {"got": "×".join(map(str, shape)) or "scalar", "want": want_s},
             )
 
-    def _from_wire(self, value: dict[str, Any]) -> np.ndarray:
+    def _from_wire(self, value: dict[str, Any], buffers: list[memoryview] | None) -> np.ndarray:
         try:
             dtype = np.dtype(str(value["dtype"]))
             shape = tuple(int(s) for s in value["shape"])
-            data = value["data"]
-        except (KeyError, TypeError, ValueError) as exc:
+            data = value["data"] if "data" in value else _buffer(buffers, value["buf"])
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
             raise PydanticCustomError("array_wire", "bad array header: {e}", {"e": str(exc)}) from exc
         if dtype != self.dtype:
             raise PydanticCustomError(
@@ -82,9 +95,10 @@ class Array:
             )
         return np.frombuffer(data, dtype=dtype).reshape(shape)
 
-    def validate(self, value: Any) -> np.ndarray:
+    def validate(self, value: Any, info: core_schema.ValidationInfo) -> np.ndarray:
         if isinstance(value, dict):
-            return self._from_wire(value)
+            ctx = info.context or {}
+            return self._from_wire(value, ctx.get(BUFFERS))
         if isinstance(value, np.ndarray):
             arr = value if value.dtype == self.dtype else value.astype(self.dtype)
         else:
@@ -100,16 +114,18 @@ class Array:
         return arr
 
     def serialize(self, value: np.ndarray, info: core_schema.SerializationInfo) -> Any:
+        head = {"dtype": value.dtype.name, "shape": list(value.shape)}
         if info.mode == "json":
-            data: Any = base64.b64encode(np.ascontiguousarray(value).tobytes()).decode("ascii")
-        elif value.flags.c_contiguous:
-            data = memoryview(value).cast("B") if value.size else b""  # type: ignore[arg-type]
-        else:
-            data = np.ascontiguousarray(value).tobytes()
-        return {"dtype": value.dtype.name, "shape": list(value.shape), "data": data}
+            data = base64.b64encode(np.ascontiguousarray(value).tobytes()).decode("ascii")
+            return {**head, "data": data}
+        buffers = (info.context or {}).get(BUFFERS)
+        if buffers is None:
+            return value
+        buffers.append(np.ascontiguousarray(value))
+        return {**head, "buf": len(buffers) - 1}
 
     def __get_pydantic_core_schema__(self, source: Any, handler: Any) -> core_schema.CoreSchema:
-        return core_schema.no_info_plain_validator_function(
+        return core_schema.with_info_plain_validator_function(
             self.validate,
             serialization=core_schema.plain_serializer_function_ser_schema(
                 self.serialize, info_arg=True

@@ -105,12 +105,22 @@ def test_wrong_kind_and_version_are_refused() -> None:
         ({"dtype": "float32", "shape": [2, 4], "data": b"\0" * 16}, "bytes"),
         ({"dtype": "float32", "shape": [10**9, 4], "data": b""}, "too large"),
         ({"dtype": "bogus", "shape": [1, 4], "data": b""}, "header"),
+        ({"dtype": "float32", "shape": [1, 4], "buf": 3}, "buffer"),
     ],
 )
 def test_bad_arrays_are_refused_with_a_reason(points: dict[str, object], reason: str) -> None:
     body = {"header": {"stamp": 1.0}, "points": points}
     with pytest.raises(DecodeError, match=reason):
         decode(msgpack.packb([MAGIC, "PointCloud", 1, body]))
+
+
+def test_trailing_bytes_and_missing_buffers_are_refused() -> None:
+    payload = encode(PointCloud(header=Header(stamp=1.0), points=np.ones((2, 4), np.float32)))
+    with pytest.raises(DecodeError, match="unexpected bytes"):
+        decode(payload + b"\x00")
+    with pytest.raises(DecodeError, match="buffer 0"):
+        decode(payload[: payload.rindex(b"\xc6")])
+    assert msgpack.unpackb(payload)[0] == MAGIC  # still one plain msgpack object
 
 
 def test_non_bytes_and_empty_payloads() -> None:

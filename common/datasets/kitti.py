@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import calendar
+import datetime as _dt
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,7 +11,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.geometry import homogeneous, load_kitti_object_calib
+from common.geometry import (
+    homogeneous,
+    invert,
+    load_kitti_object_calib,
+    load_kitti_raw_calib,
+    read_kitti_rigid,
+    rigid,
+    rpy_matrix,
+)
 from common.messages import Calibration
 
 
@@ -182,7 +192,200 @@ def iter_object_frames(root: str | Path) -> Iterator[KittiObjectFrame]:
         )
 
 
+# --- KITTI raw: timestamps, OXTS, drives -------------------------------------------------------
+
+#: Earth radius of the KITTI devkit's Mercator projection (``latToScale``/``latlonToMercator``).
+EARTH_RADIUS = 6378137.0
+
+OXTS_FIELDS = (
+    "lat", "lon", "alt", "roll", "pitch", "yaw", "vn", "ve", "vf", "vl", "vu", "ax", "ay", "az",
+    "af", "al", "au", "wx", "wy", "wz", "wf", "wl", "wu", "pos_accuracy", "vel_accuracy",
+    "navstat", "numsats", "posmode", "velmode", "orimode",
+)
+
+
+def parse_timestamp(text: str) -> float:
+    """``2011-09-26 13:02:25.961661696`` → UNIX seconds, read as UTC (KITTI states no zone).
+
+    Parsed by hand so the nanoseconds survive (``datetime`` keeps microseconds only).
+    """
+    date, _, clock = text.strip().partition(" ")
+    ymd = date.split("-")
+    hms = clock.split(":")
+    if len(ymd) != 3 or len(hms) != 3:
+        raise ValueError(f"not a KITTI timestamp: {text.strip()!r}")
+    whole, _, frac = hms[2].partition(".")
+    if not (frac.isdigit() or frac == ""):
+        raise ValueError(f"not a KITTI timestamp: {text.strip()!r}")
+    day = _dt.datetime(int(ymd[0]), int(ymd[1]), int(ymd[2]), int(hms[0]), int(hms[1]), int(whole),
+                       tzinfo=_dt.UTC)
+    return calendar.timegm(day.utctimetuple()) + (int(frac) / 10 ** len(frac) if frac else 0.0)
+
+
+def read_timestamps(path: Path) -> np.ndarray:
+    """A KITTI raw ``timestamps.txt`` as float64 UNIX seconds, one per line."""
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read timestamps: {exc.strerror}") from exc
+    out = np.empty(len(lines), dtype=np.float64)
+    n = 0
+    for lineno, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            out[n] = parse_timestamp(line)
+        except ValueError as exc:
+            raise DatasetError(f"{path}:{lineno}: {exc}") from None
+        n += 1
+    return out[:n]
+
+
+@dataclass(frozen=True)
+class OxtsPacket:
+    """One OXTS record; ``values`` follow :data:`OXTS_FIELDS` (degrees, metres, rad, m/s)."""
+
+    values: tuple[float, ...]
+
+    def field(self, name: str) -> float:
+        return self.values[OXTS_FIELDS.index(name)]
+
+    lat = property(lambda self: self.values[0], doc="latitude (deg)")
+    lon = property(lambda self: self.values[1], doc="longitude (deg)")
+    alt = property(lambda self: self.values[2], doc="altitude (m)")
+    roll = property(lambda self: self.values[3], doc="rad, 0 = level, positive = left side up")
+    pitch = property(lambda self: self.values[4], doc="rad, positive = front down")
+    yaw = property(lambda self: self.values[5], doc="rad, 0 = east, counter-clockwise")
+    vf = property(lambda self: self.values[8], doc="forward velocity (m/s)")
+    wu = property(lambda self: self.values[22], doc="angular rate around the upward axis (rad/s)")
+
+
+def read_oxts(path: Path) -> OxtsPacket:
+    """An ``oxts/data/NNNNNNNNNN.txt`` file: one line of 30 numbers."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read OXTS record: {exc.strerror}") from exc
+    fields = text.split()
+    if len(fields) != len(OXTS_FIELDS):
+        raise DatasetError(f"{path}:1: expected {len(OXTS_FIELDS)} OXTS fields, got {len(fields)}")
+    try:
+        values = tuple(float(f) for f in fields)
+    except ValueError:
+        raise DatasetError(f"{path}:1: non-numeric OXTS field") from None
+    if not all(np.isfinite(values)) or not (-90 <= values[0] <= 90 and -180 <= values[1] <= 180):
+        raise DatasetError(f"{path}:1: latitude/longitude out of range or not finite")
+    return OxtsPacket(values)
+
+
+def oxts_mercator_scale(lat0_deg: float) -> float:
+    """The devkit's ``latToScale``: Mercator scale at the first record's latitude."""
+    return float(np.cos(np.radians(lat0_deg)))
+
+
+def oxts_pose(packet: OxtsPacket, scale: float) -> np.ndarray:
+    """``T_world_imu`` of one record as in the devkit's ``convertOxtsToPose``: Mercator
+    x (east), y (north), altitude z, rotation ``Rz(yaw)·Ry(pitch)·Rx(roll)``."""
+    tx = scale * np.radians(packet.lon) * EARTH_RADIUS
+    ty = scale * EARTH_RADIUS * np.log(np.tan(np.radians(90.0 + packet.lat) / 2.0))
+    return rigid(rpy_matrix(packet.roll, packet.pitch, packet.yaw), [tx, ty, packet.alt])
+
+
+def oxts_site_poses(packets: list[OxtsPacket], t_imu_base: np.ndarray | None = None) -> list[np.ndarray]:
+    """``T_site_base`` for each record: the site frame is the first record's base pose (the
+    devkit's ``inv(T_0) · T_i``), base is the IMU unless ``t_imu_base`` (e.g. ``T_imu_velo``)."""
+    if not packets:
+        return []
+    scale = oxts_mercator_scale(packets[0].lat)
+    t_ib = np.eye(4) if t_imu_base is None else t_imu_base
+    world = [oxts_pose(p, scale) @ t_ib for p in packets]
+    origin = invert(world[0])
+    return [origin @ w for w in world]
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """One data file of a KITTI raw sensor folder with its timestamp."""
+
+    index: int
+    stamp: float
+    path: Path
+
+
+@dataclass(frozen=True)
+class KittiRawDrive:
+    """A ``<date>/<date>_drive_NNNN_sync`` folder and the date folder with its calibration."""
+
+    drive_dir: Path
+    date_dir: Path
+
+    @property
+    def name(self) -> str:
+        return self.drive_dir.name
+
+    def has(self, sensor: str) -> bool:
+        return (self.drive_dir / sensor).is_dir()
+
+    def timestamps(self, sensor: str) -> np.ndarray:
+        return read_timestamps(self.drive_dir / sensor / "timestamps.txt")
+
+    def frames(self, sensor: str, suffix: str) -> list[RawFrame]:
+        """The data files present for ``sensor`` (e.g. ``image_02``, ``.png``), in index order.
+
+        A drive may hold fewer files than timestamps (a partial copy); a file whose index has
+        no timestamp is an error naming the file.
+        """
+        data = self.drive_dir / sensor / "data"
+        if not data.is_dir():
+            return []
+        stamps = self.timestamps(sensor)
+        out = []
+        for f in sorted(data.glob(f"*{suffix}")):
+            if not f.stem.isdigit():
+                continue
+            index = int(f.stem)
+            if index >= len(stamps):
+                raise DatasetError(
+                    f"{f}: frame {index} has no line in {self.drive_dir / sensor / 'timestamps.txt'}"
+                    f" ({len(stamps)} lines)"
+                )
+            out.append(RawFrame(index, float(stamps[index]), f))
+        return out
+
+    def calibration(self, robot_id: str = "r1", camera: int = 2) -> Calibration:
+        return load_kitti_raw_calib(self.date_dir, robot_id=robot_id, camera=camera)
+
+    def t_velo_imu(self) -> np.ndarray:
+        return read_kitti_rigid(self.date_dir / "calib_imu_to_velo.txt")
+
+
+RAW_SENSORS = ("oxts", "velodyne_points", "image_00", "image_01", "image_02", "image_03")
+
+
+def _is_raw_drive(p: Path) -> bool:
+    return "_drive_" in p.name and any((p / s).is_dir() for s in RAW_SENSORS)
+
+
+def open_raw_drive(path: str | Path) -> KittiRawDrive:
+    """A KITTI raw drive from its ``*_sync``/``*_extract`` folder, a sensor folder inside it,
+    the date folder holding one drive, or a folder above that."""
+    path = Path(path)
+    if not path.is_dir():
+        raise DatasetError(f"{path}: no such KITTI raw drive folder")
+    for p in (path, path.parent):
+        if _is_raw_drive(p):
+            return KittiRawDrive(drive_dir=p, date_dir=p.parent)
+    drives = sorted(p for p in (*path.glob("*"), *path.glob("*/*")) if p.is_dir() and _is_raw_drive(p))
+    if not drives:
+        raise DatasetError(f"{path}: no KITTI raw drive (<date>_drive_NNNN_sync) here")
+    if len(drives) > 1:
+        raise DatasetError(f"{path}: several drives ({', '.join(d.name for d in drives)}); give one")
+    return KittiRawDrive(drive_dir=drives[0], date_dir=drives[0].parent)
+
+
 __all__ = [
     "DatasetError", "KittiLabel", "KittiObjectFrame", "homogeneous", "iter_object_frames",
     "plane_in_velo", "read_image", "read_labels", "read_plane", "read_velodyne",
+    "KittiRawDrive", "OxtsPacket", "RawFrame", "open_raw_drive", "oxts_pose", "oxts_site_poses",
+    "parse_timestamp", "read_oxts", "read_timestamps",
 ]

@@ -1,0 +1,1 @@
+"""Vision: YOLO detection, image quality, floor accessibility and obstacles (DESIGN §7)."""

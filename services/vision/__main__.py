@@ -1,0 +1,3 @@
+from services.vision.service import main
+
+raise SystemExit(main())

@@ -88,9 +88,9 @@ def plan(side: Side, s: UpSettings, config: Path | None) -> list[Spec]:
 def _state_args(name: str, s: UpSettings) -> list[str]:
     """Where stateful services keep their files, under ``state_dir``."""
     if name == "center":
-        return ["--db", str(s.state_dir / "center.sqlite")]
+        return ["--db-path", str(s.state_dir / "center.sqlite")]
     if name == "uplink":
-        return ["--outbox", str(s.state_dir / f"outbox-{s.robot_id}.sqlite")]
+        return ["--outbox-path", str(s.state_dir / f"outbox-{s.robot_id}.sqlite")]
     return []
 
 

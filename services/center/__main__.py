@@ -1,0 +1,3 @@
+from services.center.service import main
+
+raise SystemExit(main())

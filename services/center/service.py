@@ -1,0 +1,382 @@
+"""The control center: ingest queryable with group commit, query keys, robots' liveliness.
+
+Ingest (``sar/center/ingest``): the zenoh callback only queues the query; one writer
+thread takes whatever has queued (up to ``max_batch``), decodes each payload as a
+``Report``, stores the batch in one transaction, and only then replies an ``IngestAck``
+to each. A corrupt payload gets an error reply and never reaches the store. The runtime's
+``node.queryable`` answers inside its handler, which would serialize commits, so ingest
+and the query keys use the session directly and reply when their work is done.
+
+Queries (``sar/center/<name>``) are answered by a small pool of threads, as JSON
+(``application/json``) or, with ``format=msgpack``, as msgpack (``application/msgpack``),
+on the queryable's own key, so a wildcard query (``sar/center/*``) tells the replies apart.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Literal
+
+import msgpack
+import zenoh
+from pydantic import Field, field_validator
+
+from common import keys
+from common import log as logs
+from common.codec import DecodeError, decode, encode, encoding_of
+from common.config import NodeSettings
+from common.messages import REPORT_KINDS, Header, IngestAck, Report
+from common.node import Node, Window
+from services.center.geo import GeoOrigin
+from services.center.params import ALL_PARAMS, Params, QueryError, parse_params
+from services.center.store import INCIDENT_KINDS, OBJECT_QUERIES, Ingested, Store
+
+JSON = zenoh.Encoding.APPLICATION_JSON
+MSGPACK = zenoh.Encoding("application/msgpack")
+ACK_ENCODING = zenoh.Encoding(encoding_of(IngestAck))
+
+
+class CenterSettings(NodeSettings):
+    """Settings of the control center (``services.center`` section of a config file)."""
+
+    db_path: Path = Field(default=Path(".sarbot/center.db"), description="SQLite database file")
+    synchronous: Literal["NORMAL", "FULL"] = Field(
+        default="FULL", description="FULL: an acked report survives power loss; NORMAL: a crash")
+    merge_m: float = Field(default=1.0, gt=0, description="merge sightings closer than this (m)")
+    geo_origin: str | None = Field(
+        default=None, description="'lat,lon' of the site origin (else learnt from reports)")
+    commit_window_ms: float = Field(
+        default=0.0, ge=0, le=100, description="wait this long for more reports before a commit")
+    max_batch: int = Field(default=512, ge=1, description="most reports in one commit")
+    default_limit: int = Field(default=100, ge=1, description="rows a list query returns")
+    map_limit: int = Field(default=500, ge=1, description="features sar/center/map returns")
+    max_limit: int = Field(default=10_000, ge=1, description="largest limit= accepted")
+    liveliness_debounce_s: float = Field(
+        default=0.3, ge=0, description="group token changes this long before recording them")
+    query_workers: int = Field(default=2, ge=1, le=16, description="threads answering queries")
+
+    @field_validator("geo_origin")
+    @classmethod
+    def _geo(cls, v: str | None) -> str | None:
+        if v is not None:
+            GeoOrigin.parse(v)  # raises ValueError with the reason
+        return v
+
+
+class _Queue:
+    """A FIFO filled from zenoh callbacks (copy and return) and drained by worker threads."""
+
+    def __init__(self) -> None:
+        self._items: deque[Any] = deque()
+        self._cond = threading.Condition()
+
+    def push(self, item: Any) -> None:
+        with self._cond:
+            self._items.append(item)
+            self._cond.notify()
+
+    def take(self, n: int, timeout: float, window: float = 0.0) -> list[Any]:
+        """Up to ``n`` items; waits ``timeout`` for the first, then ``window`` for more."""
+        with self._cond:
+            if not self._items:
+                self._cond.wait(timeout)
+            if self._items and window > 0 and len(self._items) < n:
+                deadline = time.monotonic() + window
+                while len(self._items) < n and (left := deadline - time.monotonic()) > 0:
+                    self._cond.wait(left)
+            return [self._items.popleft() for _ in range(min(n, len(self._items)))]
+
+    def wake(self) -> None:
+        with self._cond:
+            self._cond.notify_all()
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class Metrics:
+    """Counters and timing windows shared by the center's threads (each update is locked)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._counts: Counter[str] = Counter()
+        self._windows: dict[str, Window] = {}
+
+    def count(self, name: str, n: int = 1) -> None:
+        with self._lock:
+            self._counts[name] += n
+
+    def timing(self, name: str, value: float) -> None:
+        with self._lock:
+            self._windows.setdefault(name, Window()).add(value)
+
+    def snapshot(self) -> dict[str, Any]:
+        with self._lock:
+            out: dict[str, Any] = dict(self._counts)
+            windows = list(self._windows.items())
+        for name, w in windows:
+            p50, p99 = w.quantiles()
+            out[name] = {"p50": round(p50, 3), "p99": round(p99, 3), "n": w.count}
+        return out
+
+
+def _error(query: zenoh.Query, message: str) -> None:
+    query.reply_err(json.dumps({"error": message}), encoding=JSON)
+
+
+class Center:
+    """Everything the center declares on a node's session; :meth:`close` undoes it."""
+
+    def __init__(self, node: Node, store: Store, settings: CenterSettings) -> None:
+        self.node, self.store, self.settings = node, store, settings
+        self.metrics = Metrics()
+        self._burst = logs.BurstLimiter()
+        self._started = time.time()
+        self._stop = threading.Event()
+        self._ingest_q = _Queue()
+        self._query_q = _Queue()
+        self._live: dict[str, Counter[str]] = {}
+        self._due: dict[str, float] = {}
+        self._live_lock = threading.Lock()
+        session = node.session
+        self._declared = [session.declare_queryable(keys.center_ingest(), self._ingest_q.push)]
+        for name in keys.CENTER_QUERIES:
+            self._declared.append(session.declare_queryable(
+                keys.center(name), self._enqueue(name), complete=True))
+        self._declared.append(
+            session.declare_queryable(keys.center("robots") + "/*", self._enqueue("robot")))
+        self._threads = [threading.Thread(target=self._write_loop, name="center-writer")]
+        self._threads += [threading.Thread(target=self._query_loop, name=f"center-query-{i}")
+                          for i in range(settings.query_workers)]
+        for t in self._threads:
+            t.start()
+        # Robots thought online before a restart: confirmed or marked offline once the
+        # liveliness history has had time to arrive.
+        settle = time.monotonic() + max(1.0, 2 * settings.liveliness_debounce_s)
+        for robot in store.known_robots():
+            self._due[robot] = settle
+        node.watch_liveliness(keys.all_alive(), self._on_alive, history=True)
+
+    def close(self) -> None:
+        """Stop answering, finish the batch in hand, and join the threads."""
+        for q in self._declared:
+            q.undeclare()
+        self._stop.set()
+        self._ingest_q.wake()
+        self._query_q.wake()
+        for t in self._threads:
+            t.join(5.0)
+
+    def _enqueue(self, name: str) -> Callable[[zenoh.Query], None]:
+        return lambda q: self._query_q.push((name, q))
+
+    # --- ingest -----------------------------------------------------------------------
+
+    def _write_loop(self) -> None:
+        window = self.settings.commit_window_ms / 1e3
+        while not (self._stop.is_set() and not len(self._ingest_q)):
+            queries = self._ingest_q.take(self.settings.max_batch, 0.05, window)
+            if queries:
+                self._ingest(queries)
+            self._flush_liveliness()
+
+    def _ingest(self, queries: list[zenoh.Query]) -> None:
+        t0 = time.perf_counter()
+        reports: list[tuple[zenoh.Query, Report]] = []
+        for q in queries:
+            report = self._decode(q)
+            if report is None:
+                q.drop()
+            else:
+                reports.append((q, report))
+        if not reports:
+            return
+        try:
+            results: list[Ingested | str] = list(self.store.ingest([r for _, r in reports]))
+        except Exception as exc:  # isolate the report that fails, keep the others
+            self.node.log.error("ingest_batch_failed", error=f"{type(exc).__name__}: {exc}",
+                                n=len(reports))
+            results = [self._ingest_alone(r) for _, r in reports]
+        self.metrics.timing("batch_ms", (time.perf_counter() - t0) * 1e3)  # decode + commit
+        self.metrics.timing("batch_size", len(reports))
+        for (q, report), res in zip(reports, results, strict=True):
+            if isinstance(res, str):
+                _error(q, f"report {report.report_id} not stored: {res}")
+            else:
+                ack = IngestAck(
+                    header=Header(stamp=time.time(), frame_id="center",
+                                  robot_id=report.header.robot_id),
+                    report_id=report.report_id, stored=True, duplicate=res.duplicate)
+                q.reply(keys.center_ingest(), encode(ack), encoding=ACK_ENCODING)
+                self.metrics.count("duplicates" if res.duplicate else "stored")
+            q.drop()
+
+    def _ingest_alone(self, report: Report) -> Ingested | str:
+        try:
+            return self.store.ingest([report])[0]
+        except Exception as exc:
+            self.metrics.count("store_errors")
+            return f"{type(exc).__name__}: {exc}"
+
+    def _decode(self, q: zenoh.Query) -> Report | None:
+        """The query's Report, or None after an error reply (or for a wildcard probe)."""
+        if q.payload is None:
+            if str(q.key_expr) == keys.center_ingest():
+                self.metrics.count("rejected")
+                _error(q, "ingest needs an encoded Report as the query payload")
+            return None  # a wildcard query such as sar/center/** is not a delivery
+        try:
+            return decode(q.payload.to_bytes(), Report)
+        except DecodeError as exc:
+            self.metrics.count("rejected")
+            log_now, suppressed = self._burst.should_log()
+            if log_now:
+                self.node.log.warning("ingest_rejected", reason=exc.reason, suppressed=suppressed)
+            _error(q, f"report refused: {exc.reason}")
+            return None
+
+    # --- liveliness -------------------------------------------------------------------
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        try:
+            parsed = keys.parse(key)
+        except keys.InvalidKey:
+            return
+        if parsed.robot == keys.CENTER:
+            return
+        with self._live_lock:
+            services = self._live.setdefault(parsed.robot, Counter())
+            services[parsed.parts["service"]] += 1 if alive else -1
+            if services[parsed.parts["service"]] <= 0:
+                del services[parsed.parts["service"]]
+            self._due.setdefault(parsed.robot,
+                                 time.monotonic() + self.settings.liveliness_debounce_s)
+        self._ingest_q.wake()
+
+    def _flush_liveliness(self) -> None:
+        now = time.monotonic()
+        with self._live_lock:
+            ready = [r for r, due in self._due.items() if due <= now]
+            snapshot = {r: list(self._live.get(r, ())) for r in ready}
+            for r in ready:
+                del self._due[r]
+        for robot, services in snapshot.items():
+            try:
+                for kind in self.store.set_services(robot, services):
+                    self.node.log.info(kind, robot=robot, services=",".join(sorted(services)))
+            except sqlite3.Error as exc:  # retried with the next liveliness change
+                self.node.log.error("liveliness_store_failed", robot=robot, error=str(exc))
+
+    # --- queries ----------------------------------------------------------------------
+
+    def _query_loop(self) -> None:
+        while not self._stop.is_set():
+            for name, q in self._query_q.take(1, 0.1):
+                t0 = time.perf_counter()
+                try:
+                    self._answer(name, q)
+                except QueryError as exc:
+                    self.metrics.count("query_errors")
+                    _error(q, str(exc))
+                except Exception as exc:  # a bug must not kill the worker
+                    self.metrics.count("query_errors")
+                    self.node.log.error("query_failed", key=str(q.key_expr),
+                                        error=f"{type(exc).__name__}: {exc}")
+                    _error(q, f"internal error: {type(exc).__name__}")
+                finally:
+                    q.drop()
+                    self.metrics.timing(f"query_{name}_ms", (time.perf_counter() - t0) * 1e3)
+
+    def _answer(self, name: str, q: zenoh.Query) -> None:
+        raw: dict[str, str] = dict(q.parameters)  # type: ignore[call-overload]
+        if name == "robot":
+            self._answer_robots(q, raw)
+            return
+        key = keys.center(name)
+        p = parse_params(raw, key=key, **self._rules(name))
+        body: Any
+        if name == "stats":
+            body = {"store": self.store.stats(), "ingest_backlog": len(self._ingest_q),
+                    "center": self.metrics.snapshot(),
+                    "uptime_s": round(time.time() - self._started, 3)}
+        elif name == "map":
+            body = self.store.map_json(p) if p.format == "json" else self.store.map(p)
+        else:
+            fetch = self._list_query(name)
+            rows = fetch(replace(p, limit=p.limit + 1))
+            body = {"key": key, "count": min(len(rows), p.limit), "limit": p.limit,
+                    "more": len(rows) > p.limit, "items": rows[:p.limit]}
+        _reply(q, key, body, p)
+
+    def _list_query(self, name: str) -> Callable[[Params], list[dict[str, Any]]]:
+        if name in OBJECT_QUERIES:
+            return lambda p: self.store.objects(name, p)
+        if name == "incidents":
+            return self.store.incidents
+        return self.store.robots
+
+    def _rules(self, name: str) -> dict[str, Any]:
+        s = self.settings
+        rules: dict[str, Any] = {"default_limit": s.default_limit, "max_limit": s.max_limit}
+        if name == "stats":
+            rules["allowed"] = frozenset({"format"})
+        elif name == "robots":
+            rules["allowed"] = frozenset({"since", "until", "robot", "kind", "limit", "format"})
+            rules["kinds"] = frozenset({"online", "offline"})
+        elif name == "incidents":
+            rules["kinds"] = INCIDENT_KINDS
+        elif name == "map":
+            rules["kinds"] = frozenset(REPORT_KINDS)
+            rules["default_limit"] = s.map_limit
+        else:
+            rules["allowed"] = ALL_PARAMS
+        return rules
+
+    def _answer_robots(self, q: zenoh.Query, raw: dict[str, str]) -> None:
+        """``sar/center/robots/<robot>``: one reply per known robot the key expression names."""
+        p = parse_params(raw, key="sar/center/robots/<robot>", allowed=frozenset({"format"}))
+        asked = zenoh.KeyExpr(str(q.key_expr))
+        exact = "*" not in str(asked)
+        if exact:
+            robot = str(asked).rsplit("/", 1)[1]
+            _reply(q, str(asked), self.store.robot(robot), p)
+            return
+        for robot in self.store.known_robots():
+            key = keys.center("robots", robot)
+            if asked.intersects(zenoh.KeyExpr(key)):
+                _reply(q, key, self.store.robot(robot), p)
+
+
+def _reply(q: zenoh.Query, key: str, body: Any, p: Params) -> None:
+    """Reply ``body`` in the asked format; a str body is JSON text already."""
+    if p.format == "msgpack":
+        q.reply(key, msgpack.packb(body, use_bin_type=True), encoding=MSGPACK)
+    elif isinstance(body, str):
+        q.reply(key, body, encoding=JSON)
+    else:
+        q.reply(key, json.dumps(body, separators=(",", ":"), allow_nan=False), encoding=JSON)
+
+
+def main(argv: list[str] | None = None) -> int:
+    settings = CenterSettings.load(argv, service="center", prog="sarbot run center")
+    geo = GeoOrigin.parse(settings.geo_origin) if settings.geo_origin else None
+    store = Store(settings.db_path, merge_m=settings.merge_m, synchronous=settings.synchronous,
+                  geo_origin=geo)
+    try:
+        with Node("center", settings, scope="center") as node:
+            center = Center(node, store, settings)
+            node.log.info("center_ready", db=str(settings.db_path), synchronous=settings.synchronous,
+                          reports=store.stats()["reports"])
+            try:
+                return node.run()
+            finally:
+                center.close()
+    finally:
+        store.close()

@@ -1,0 +1,3 @@
+from services.uplink.service import main
+
+raise SystemExit(main())

@@ -33,6 +33,7 @@ from typing import Any, Generic, Literal, Self, TypeVar
 
 import numpy as np
 import zenoh
+import zenoh.ext
 
 from common import keys
 from common import log as logs
@@ -104,7 +105,7 @@ class Window:
     def quantiles(self) -> tuple[float, float]:
         if not self._values:
             return 0.0, 0.0
-        p50, p99 = np.percentile(np.fromiter(self._values, float), [50, 99])
+        p50, p99 = np.percentile(np.array(list(self._values), dtype=float), [50, 99])
         return float(p50), float(p99)
 
 
@@ -112,20 +113,30 @@ class Publisher(Generic[M]):
     """A typed publisher: ``sensor`` QoS drops under congestion and is express; ``events``
     blocks and is reliable, so nothing is lost silently."""
 
-    def __init__(self, node: Node, key: str, kind: type[M], qos: QoS) -> None:
+    def __init__(self, node: Node, key: str, kind: type[M], qos: QoS, history: int = 0) -> None:
         if "*" in key or "$" in key:
             raise keys.InvalidKey(f"cannot publish on a wildcard key {key!r}")
         self.key, self.kind, self.qos = key, kind, qos
         self._node = node
         sensor = qos == "sensor"
-        self._pub = node.session.declare_publisher(
-            key,
-            encoding=zenoh.Encoding(encoding_of(kind)),
-            congestion_control=zenoh.CongestionControl.DROP if sensor else zenoh.CongestionControl.BLOCK,
-            express=sensor,
-            reliability=zenoh.Reliability.BEST_EFFORT if sensor else zenoh.Reliability.RELIABLE,
-            priority=zenoh.Priority.DATA if sensor else zenoh.Priority.DATA_HIGH,
-        )
+        options: dict[str, Any] = {
+            "encoding": zenoh.Encoding(encoding_of(kind)),
+            "congestion_control": zenoh.CongestionControl.DROP if sensor else zenoh.CongestionControl.BLOCK,
+            "express": sensor,
+            "reliability": zenoh.Reliability.BEST_EFFORT if sensor else zenoh.Reliability.RELIABLE,
+            "priority": zenoh.Priority.DATA if sensor else zenoh.Priority.DATA_HIGH,
+        }
+        self._pub: Any
+        if history > 0:
+            # A zenoh-ext advanced publisher keeps the last ``history`` samples, so a subscriber
+            # with history (the uplink) that (re)joins late still gets what it missed.
+            self._pub = zenoh.ext.declare_advanced_publisher(
+                node.session, key, cache=zenoh.ext.CacheConfig(max_samples=history),
+                sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=None, sporadic_heartbeat=1.0),
+                publisher_detection=True,
+                **options)
+        else:
+            self._pub = node.session.declare_publisher(key, **options)
         self.published = 0
         self.bytes = 0
 
@@ -324,7 +335,8 @@ class Queryable(_Worker):
             )
             result = self._handler(incoming)
             if result is not None:
-                reply_with(query, key, result)
+                concrete = "*" not in self.key and "$" not in self.key
+                reply_with(query, self.key if concrete else key, result)
             self.served += 1
         except QueryError as exc:
             self.errors += 1
@@ -443,6 +455,7 @@ class Node:
         self._watches: list[_LivelinessWatch] = []
         self._timings: dict[str, Window] = {}
         self._counters: dict[str, float] = {}
+        self._health_lock = threading.Lock()
         self._last_error: str | None = None
         self._started = time.time()
         self._closed = False
@@ -533,8 +546,9 @@ class Node:
 
     # --- declarations ---------------------------------------------------------------------
 
-    def publisher(self, key: str, kind: type[M], qos: QoS = "sensor") -> Publisher[M]:
-        pub = Publisher(self, key, kind, qos)
+    def publisher(self, key: str, kind: type[M], qos: QoS = "sensor", history: int = 0) -> Publisher[M]:
+        """A typed publisher; ``history > 0`` caches that many samples for late subscribers."""
+        pub = Publisher(self, key, kind, qos, history)
         self._pubs.append(pub)
         return pub
 
@@ -575,17 +589,21 @@ class Node:
 
     def timing(self, name: str, ms: float) -> None:
         """Record a duration (e.g. a pipeline stage); stats report its p50 and p99."""
-        self._timings.setdefault(name, Window()).add(ms)
+        with self._health_lock:
+            self._timings.setdefault(name, Window()).add(ms)
 
     def count(self, name: str, n: float = 1) -> None:
-        self._counters[name] = self._counters.get(name, 0) + n
+        with self._health_lock:
+            self._counters[name] = self._counters.get(name, 0) + n
 
     def header(self, stamp: float, frame_id: str = "base", seq: int = 0) -> Header:
         return Header(stamp=stamp, frame_id=frame_id, seq=seq, robot_id=self.robot_id)
 
     def stats(self) -> ServiceStats:
-        extra = dict(self._counters)
-        for name, w in self._timings.items():
+        with self._health_lock:
+            extra = dict(self._counters)
+            windows = list(self._timings.items())
+        for name, w in windows:
             p50, p99 = w.quantiles()
             extra[f"{name}_p50"] = p50
             extra[f"{name}_p99"] = p99

@@ -10,18 +10,16 @@ byte for byte as they travelled.
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from common.codec import MAGIC
+from common.codec import decode
 from common.datasets.kitti import DatasetError
 from common.datasets.textlog import Bad
 from common.messages import Message
@@ -32,21 +30,11 @@ SCHEMA_ENCODING = "jsonschema"
 COMPRESSION = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
 
 
-def payload_info(payload: bytes) -> tuple[str, int, float]:
-    """(kind, version, header stamp) of an encoded sarbot message; ValueError if it is not one."""
-    try:
-        obj = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:  # msgpack raises several unrelated types
-        raise ValueError(f"not msgpack: {type(exc).__name__}") from None
-    if not (isinstance(obj, list) and len(obj) == 4 and obj[0] == MAGIC and isinstance(obj[3], dict)):
-        raise ValueError("not a sarbot message")
-    try:
-        stamp = float(obj[3]["header"]["stamp"])
-    except (KeyError, TypeError, ValueError):
-        raise ValueError("message has no header stamp") from None
-    if not math.isfinite(stamp):
-        raise ValueError("header stamp is not finite")
-    return str(obj[1]), int(obj[2]), stamp
+def payload_info(payload: bytes) -> tuple[type[Message], float]:
+    """(kind, header stamp) of an encoded sarbot message, validated by the codec (so only
+    messages a consumer can decode get recorded); :class:`DecodeError` if it is not one."""
+    msg = decode(payload)
+    return type(msg), msg.header.stamp
 
 
 def to_ns(seconds: float) -> int:

@@ -101,15 +101,15 @@ def iter_breezyslam(path: str | Path) -> Iterator[tuple[Scan, WheelTicks] | Bad]
         if len(tokens) != 24 + URG04LX_BEAMS + 1:
             yield Bad(f"{path}:{lineno}", f"{len(tokens)} fields, expected {24 + URG04LX_BEAMS + 1}")
             continue
-        try:
-            values = np.array(tokens[: 24 + URG04LX_BEAMS], dtype=np.int64)
+        try:  # only these tokens are defined (the others hold floats and flags)
+            stamp_us, left, right = int(tokens[0]), int(tokens[2]), int(tokens[3])
+            ranges = np.array(tokens[24 : 24 + URG04LX_BEAMS], dtype=np.int64)
         except ValueError:
-            yield Bad(f"{path}:{lineno}", "non-integer field")
+            yield Bad(f"{path}:{lineno}", "timestamp, wheel ticks or a range is not an integer")
             continue
-        ranges = values[24:]
         if np.any(ranges < 0):
             yield Bad(f"{path}:{lineno}", "negative range")
             continue
-        scan = Scan(lineno, values[0] / 1e6, angle_min, inc, URG04LX_RANGE[0], URG04LX_RANGE[1],
+        scan = Scan(lineno, stamp_us / 1e6, angle_min, inc, URG04LX_RANGE[0], URG04LX_RANGE[1],
                     (ranges / 1000.0).astype(np.float32))
-        yield scan, WheelTicks(int(values[2]), int(values[3]))
+        yield scan, WheelTicks(left, right)

@@ -1,0 +1,1 @@
+"""2D LiDAR driver: CARMEN logs, sarbot CSV and BreezySLAM ``.dat`` → LaserScan."""

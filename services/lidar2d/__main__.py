@@ -1,0 +1,3 @@
+from services.lidar2d.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,3 @@
+from services.lidar3d.service import main
+
+raise SystemExit(main())

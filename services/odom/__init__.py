@@ -1,0 +1,1 @@
+"""Odometry driver: KITTI raw OXTS, CARMEN ODOM, or a robot standing at the site origin."""

@@ -1,0 +1,3 @@
+from services.odom.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,3 @@
+from services.record.service import main
+
+raise SystemExit(main())

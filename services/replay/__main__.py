@@ -1,0 +1,3 @@
+from services.replay.service import main
+
+raise SystemExit(main())

@@ -1,0 +1,3 @@
+from services.lidar.service import main
+
+raise SystemExit(main())

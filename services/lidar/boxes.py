@@ -1,0 +1,232 @@
+"""Per-cluster geometry: centroid, boxes, the closest return, and the object's box centre.
+
+The centroid of what a LiDAR sees of a car is not the car's centre: only the faces towards
+the sensor return points, so the centroid sits short of the centre (0.6–1.4 m on the KITTI
+cars in ``data/kitti/object``). The centre is therefore taken from a fitted rectangle: the
+L-shape fit of Zhang et al. (2017, "Efficient L-shape fitting for vehicle detection using
+laser scanners", closeness criterion) finds the orientation, the points' extent along it
+gives the visible rectangle, and where the sensor sees only one side along an axis the
+rectangle is extended away from the sensor to the typical vehicle dimension
+(``vehicle_length`` × ``vehicle_width``), for clusters of a vehicle's height and size.
+That is sound because the hidden part of an object lies behind its visible faces: the
+visible extent along such an axis is only a lower bound of the true one.
+
+Everything is computed for all clusters at once, over points sorted by label.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from common.messages import Cluster
+from services.lidar.params import LidarParams
+
+_LSHAPE_MAX_POINTS = 150  # points per cluster the orientation search scores
+_LSHAPE_COARSE_DEG = 5.0
+_CLOSENESS_FLOOR = 0.01  # d0 of Zhang et al.: distances below 1 cm count as 1 cm
+
+
+@dataclass(frozen=True)
+class Groups:
+    """Points sorted by cluster label: ``order`` into the input, ``first`` index of each run."""
+
+    order: np.ndarray
+    first: np.ndarray
+    label: np.ndarray  # label of each run
+    size: np.ndarray
+
+    @classmethod
+    def of(cls, labels: np.ndarray) -> Groups:
+        keep = np.flatnonzero(labels >= 0)
+        order = keep[np.argsort(labels[keep])]
+        lab = labels[order]
+        first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]]) if len(lab) else keep[:0]
+        return cls(order, first, lab[first], np.diff(np.r_[first, len(lab)]))
+
+    def run(self) -> np.ndarray:
+        """Run index of each sorted point."""
+        return np.repeat(np.arange(len(self.first)), self.size)
+
+    def sum(self, values: np.ndarray) -> np.ndarray:
+        return np.add.reduceat(values[self.order], self.first, axis=0)
+
+    def max(self, values: np.ndarray) -> np.ndarray:
+        return np.maximum.reduceat(values[self.order], self.first, axis=0)
+
+    def min(self, values: np.ndarray) -> np.ndarray:
+        return np.minimum.reduceat(values[self.order], self.first, axis=0)
+
+
+def _edge_distance(c: np.ndarray, first: np.ndarray, run: np.ndarray) -> np.ndarray:
+    """Distance of each coordinate to the nearer end of its run's extent (per angle)."""
+    hi, lo = np.maximum.reduceat(c, first)[run], np.minimum.reduceat(c, first)[run]
+    return np.minimum(hi - c, c - lo)
+
+
+def _closeness(x: np.ndarray, y: np.ndarray, theta: np.ndarray, first: np.ndarray,
+               run: np.ndarray) -> np.ndarray:
+    """Closeness score (runs × angles) of each run at each of its candidate angles.
+
+    Points near an edge of the run's bounding rectangle at that angle score high, so the
+    best angle lines the edges up with the visible sides (an L, or one straight side).
+    The trigonometry is per run and angle, not per point; float32 is plenty for a score.
+    """
+    cos = np.cos(theta).astype(np.float32)[run]
+    sin = np.sin(theta).astype(np.float32)[run]
+    xf, yf = x.astype(np.float32)[:, None], y.astype(np.float32)[:, None]
+    d = np.minimum(_edge_distance(xf * cos + yf * sin, first, run),
+                   _edge_distance(yf * cos - xf * sin, first, run))
+    return np.add.reduceat(1.0 / np.maximum(d, np.float32(_CLOSENESS_FLOOR)), first)
+
+
+def lshape_yaws(xy: np.ndarray, groups: Groups, step_deg: float) -> np.ndarray:
+    """L-shape orientation in [0, π/2) of every cluster: 5° steps, then ``step_deg`` steps.
+
+    Each cluster is scored on at most ``_LSHAPE_MAX_POINTS`` of its points, taken evenly.
+    """
+    stride = np.maximum(1, -(-groups.size // _LSHAPE_MAX_POINTS))
+    rank = np.arange(len(groups.order)) - np.repeat(groups.first, groups.size)
+    keep = rank % np.repeat(stride, groups.size) == 0
+    run = groups.run()[keep]
+    pts = xy[groups.order[keep]]
+    first = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
+    coarse_step = max(_LSHAPE_COARSE_DEG, step_deg)
+    coarse = np.radians(np.arange(0.0, 90.0, coarse_step))
+    score = _closeness(pts[:, 0], pts[:, 1], np.broadcast_to(coarse, (len(first), len(coarse))),
+                       first, run)
+    best = coarse[np.argmax(score, axis=1)]
+    fine = best[:, None] + np.radians(np.arange(-coarse_step + step_deg, coarse_step, step_deg))
+    score = _closeness(pts[:, 0], pts[:, 1], fine, first, run)
+    return np.mod(fine[np.arange(len(first)), np.argmax(score, axis=1)], np.pi / 2)
+
+
+def complete_rects(
+    yaw: np.ndarray, lo: np.ndarray, hi: np.ndarray, height: np.ndarray, p: LidarParams
+) -> tuple[np.ndarray, np.ndarray]:
+    """Extend visible rectangles (bounds ``lo``/``hi`` along axes yaw, yaw+90°) to vehicles.
+
+    Only clusters ``vehicle_min_height``…``vehicle_max_height`` tall that show at least
+    ``vehicle_min_visible`` (a person shows ~1 m) and at most 1.5 vehicle lengths are
+    completed. The axis already longer than a vehicle's width (+0.3 m) is the length; if
+    neither is (an end face seen alone), the length lies along the axis closer to the line
+    of sight. An axis is completed only where less than half its typical size shows (one
+    face seen, not the object's extent) and the sensor lies beyond one of its two sides:
+    that side faces the sensor, and the hidden one is pushed back to the typical size.
+    """
+    size = hi - lo
+    longest = size.max(axis=1)
+    eligible = (height >= p.vehicle_min_height) & (height <= p.vehicle_max_height)
+    eligible &= (longest >= p.vehicle_min_visible) & (longest <= 1.5 * p.vehicle_length)
+    centre = (lo + hi) / 2.0  # in the rectangle's own axes: the line of sight is this vector
+    long_axis = np.where(longest > p.vehicle_width + 0.3, np.argmax(size, axis=1),
+                         np.argmax(np.abs(centre), axis=1))
+    typical = np.where(np.arange(2)[None, :] == long_axis[:, None], p.vehicle_length,
+                       p.vehicle_width)
+    short = eligible[:, None] & (size < 0.5 * typical)
+    front_low = short & (lo > 0)
+    front_high = short & (hi < 0)
+    return np.where(front_high, hi - typical, lo), np.where(front_low, lo + typical, hi)
+
+
+def _rotate(x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Coordinates along (yaw, yaw + 90°)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    return x * c + y * s, y * c - x * s
+
+
+def describe_all(
+    pts: np.ndarray,
+    weights: np.ndarray,
+    labels: np.ndarray,
+    raw: np.ndarray,
+    raw_labels: np.ndarray,
+    heights: np.ndarray,
+    params: LidarParams,
+) -> list[Cluster]:
+    """Describe every cluster and keep those passing the filters of paper 002.
+
+    ``pts`` are voxel means carrying ``weights`` LiDAR points each, with cluster
+    ``labels``; ``raw`` the LiDAR points with ``raw_labels`` (the exact extent, the closest
+    real return); ``heights`` the voxels' heights above the ground. Filters: LiDAR points
+    within ``cluster_min_points…cluster_max_points``, oriented length up to
+    ``cluster_max_length``, height up to ``cluster_max_height``, closest return within
+    ``cluster_max_range``.
+    """
+    p = params
+    g = Groups.of(labels)
+    if len(g.first) == 0:
+        return []
+    count = g.sum(weights)
+    keep = (count >= p.cluster_min_points) & (count <= p.cluster_max_points)
+    slot = np.full(int(labels.max()) + 1, -1)
+    slot[g.label] = np.arange(len(g.label))
+    labels = np.where((labels >= 0) & keep[slot[np.maximum(labels, 0)]], labels, -1)
+    g = Groups.of(labels)
+    if len(g.first) == 0:
+        return []
+    count = g.sum(weights)
+    centroid = g.sum(pts * weights[:, None]) / count[:, None]
+    height = g.max(heights)
+    z_lo, z_hi = g.min(pts[:, 2]), g.max(pts[:, 2])
+    # oriented box from the principal axes of the ground plan (2×2 covariance, closed form)
+    run = g.run()
+    xy = pts[g.order, :2]
+    mean = np.add.reduceat(xy, g.first, axis=0) / g.size[:, None]
+    d = xy - mean[run]
+    sxx, syy, sxy = (np.add.reduceat(v, g.first)
+                     for v in (d[:, 0] ** 2, d[:, 1] ** 2, d[:, 0] * d[:, 1]))
+    yaw = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    along, across = _rotate(d[:, 0], d[:, 1], yaw[run])
+    a_lo, a_hi = np.minimum.reduceat(along, g.first), np.maximum.reduceat(along, g.first)
+    c_lo, c_hi = np.minimum.reduceat(across, g.first), np.maximum.reduceat(across, g.first)
+    obb_mid_a, obb_mid_c = (a_lo + a_hi) / 2, (c_lo + c_hi) / 2
+    obb_xy = mean + np.stack([obb_mid_a * np.cos(yaw) - obb_mid_c * np.sin(yaw),
+                              obb_mid_a * np.sin(yaw) + obb_mid_c * np.cos(yaw)], axis=1)
+    # raw returns: exact axis-aligned box and the return closest to the centroid
+    rg = Groups.of(raw_labels)
+    rslot = np.searchsorted(rg.label, g.label)
+    r_lo, r_hi = rg.min(raw)[rslot], rg.max(raw)[rslot]
+    rrun = rg.run()
+    centre_of_run = np.zeros((len(rg.first), 3))
+    centre_of_run[rslot] = centroid
+    raw_sorted = raw[rg.order]
+    dist2 = ((raw_sorted - centre_of_run[rrun]) ** 2).sum(axis=1)
+    pick = np.lexsort((dist2, rrun))
+    closest = raw_sorted[pick[np.r_[True, rrun[pick][1:] != rrun[pick][:-1]]]][rslot]
+    rng = np.linalg.norm(closest, axis=1)
+    # object centre: L-shape rectangle, completed to a vehicle where only one side shows
+    lyaw = lshape_yaws(pts[:, :2], g, p.lshape_angle_step_deg)
+    e1, e2 = _rotate(xy[:, 0], xy[:, 1], lyaw[run])
+    lo = np.stack([np.minimum.reduceat(e1, g.first), np.minimum.reduceat(e2, g.first)], axis=1)
+    hi = np.stack([np.maximum.reduceat(e1, g.first), np.maximum.reduceat(e2, g.first)], axis=1)
+    lo, hi = complete_rects(lyaw, lo, hi, height, p)
+    m1, m2 = (lo[:, 0] + hi[:, 0]) / 2, (lo[:, 1] + hi[:, 1]) / 2
+    centre_xy = np.stack([m1 * np.cos(lyaw) - m2 * np.sin(lyaw),
+                          m1 * np.sin(lyaw) + m2 * np.cos(lyaw)], axis=1)
+    passed = (a_hi - a_lo <= p.cluster_max_length) & (height <= p.cluster_max_height)
+    passed &= rng <= p.cluster_max_range
+    out: list[Cluster] = []
+    for k in np.flatnonzero(passed).tolist():
+        out.append(Cluster(
+            id=len(out),
+            n_points=int(round(float(count[k]))),
+            centroid=_vec3(centroid[k]),
+            center=(float(centre_xy[k, 0]), float(centre_xy[k, 1]),
+                    float(r_lo[k, 2] + r_hi[k, 2]) / 2.0),
+            aabb_min=_vec3(r_lo[k]),
+            aabb_max=_vec3(r_hi[k]),
+            obb_center=(float(obb_xy[k, 0]), float(obb_xy[k, 1]), float(z_lo[k] + z_hi[k]) / 2.0),
+            obb_size=(float(a_hi[k] - a_lo[k]), float(c_hi[k] - c_lo[k]),
+                      float(z_hi[k] - z_lo[k])),
+            obb_yaw=float(yaw[k]),
+            height=max(float(height[k]), 0.0),
+            closest_point=_vec3(closest[k]),
+            range=float(rng[k]),
+        ))
+    return out
+
+
+def _vec3(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))

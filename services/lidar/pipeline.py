@@ -1,0 +1,164 @@
+"""The whole LiDAR stage on one scan: points in, clusters, planes, hazards and grid out.
+
+Order (each stage timed into ``stage_ms``):
+
+1. ``prep``: finite points inside the region of interest and outside the safety radius
+   (the robot's own body), at most ``max_points`` of them (seeded random subsample),
+   merged to a ``voxel_size`` grid;
+2. ``normals``: per-point normals and slope (paper 004, eq. 1);
+3. ``planes``: ground (RANSAC with a normal constraint on the lowest points), ceiling;
+4. ``cluster``: obstacle points (above the ground, not level ground) → DBSCAN hierarchy;
+5. ``boxes``: per-cluster geometry and box centre, filtered by size and points (paper 002);
+6. ``grid``: traversability grid (paper 004);
+7. ``hazards``: low clearance, collapsed ceiling, holes, steep ground on the path ahead.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.messages import Cluster, Clusters, Hazard, Header, Plane, TraversabilityGrid
+from services.lidar import hazards as hz
+from services.lidar.boxes import describe_all
+from services.lidar.cloud import crop, subsample, voxel_downsample, xyz_view
+from services.lidar.cluster import cluster_points
+from services.lidar.ground import PlaneFit, find_ceiling, find_ground
+from services.lidar.params import LidarParams
+from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, traversability
+
+
+@dataclass
+class LidarResult:
+    """What one scan yields; ``note`` says why something is missing (no points, no ground)."""
+
+    clusters: list[Cluster]
+    ground: PlaneFit | None
+    ceiling: PlaneFit | None
+    hazards: list[Hazard]
+    hazards_known: bool
+    grid: np.ndarray
+    grid_spec: GridSpec
+    n_input: int
+    n_roi: int  # finite points in the region of interest
+    n_used: int  # of those, kept (fewer than n_roi when the max_points cap subsampled)
+    note: str = ""
+    stage_ms: dict[str, float] = field(default_factory=dict)
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.ms[name] = (time.perf_counter() - t0) * 1000.0
+
+
+def _empty(spec: GridSpec, n_input: int, n_roi: int, n_used: int, note: str,
+           ms: dict[str, float], ceiling: PlaneFit | None = None) -> LidarResult:
+    grid = np.full((spec.rows, spec.cols), TraversabilityGrid.UNKNOWN, dtype=np.uint8)
+    return LidarResult([], None, ceiling, [], False, grid, spec, n_input, n_roi, n_used, note, ms)
+
+
+def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResult:
+    """Run the stage on an N×3 or N×4 float array (sensor frame); never raises on content.
+
+    Shape errors (not N×3/N×4, not numeric) raise ValueError; empty clouds, NaN/inf points,
+    too few points and clouds without a ground give an empty result with hazards unknown
+    and a ``note`` saying why.
+    """
+    p = params or LidarParams()
+    timer = _Timer()
+    spec = GridSpec.covering(p.roi_x, p.roi_y, p.grid_resolution)
+    with timer.stage("prep"):
+        xyz = xyz_view(points)
+        n_input = len(xyz)
+        keep = np.flatnonzero(crop(xyz, p.roi_x, p.roi_y, p.roi_z, p.safety_radius))
+        n_roi = len(keep)
+        picked = subsample(len(keep), p.max_points, p.seed)
+        if picked is not None:
+            keep = keep[picked]
+        raw = xyz[keep].astype(np.float64)
+        vox = voxel_downsample(raw, p.voxel_size)
+    if len(raw) < 3:
+        return _empty(spec, n_input, n_roi, len(raw), "fewer than 3 finite points in the region",
+                      timer.ms)
+    pts = vox.points
+    with timer.stage("normals"):
+        steepness = 90.0 - slope_deg(point_normals(pts, p.normal_cell))
+        level = np.nan_to_num(steepness, nan=90.0) < p.ground_max_slope_deg
+    with timer.stage("planes"):
+        ground = find_ground(
+            pts, cell=p.plane_cell, threshold=p.plane_threshold, iterations=p.plane_iterations,
+            max_tilt_deg=p.plane_max_tilt_deg, min_inliers=p.plane_min_inliers,
+            min_fraction=p.plane_min_fraction, max_depth=p.ground_max_depth, seed=p.seed,
+        )
+        ceiling = find_ceiling(
+            pts, level, ground, cell=p.plane_cell, threshold=p.plane_threshold,
+            iterations=p.plane_iterations, max_tilt_deg=p.plane_max_tilt_deg,
+            min_inliers=p.plane_min_inliers, min_extent=p.ceiling_min_extent, seed=p.seed,
+        )
+    if ground is None:
+        return _empty(spec, n_input, n_roi, len(raw),
+                      "no ground plane: objects and hazards unknown", timer.ms, ceiling)
+    heights = ground.height(pts)
+    ground_like = (heights < p.obstacle_min_height) | ((heights < p.ground_max_rise) & level)
+    ground_like &= heights >= -p.hole_depth  # returns from inside a hole are not floor
+    with timer.stage("cluster"):
+        obstacle = ~ground_like & (heights < p.obstacle_max_height)
+        if ceiling is not None:
+            obstacle &= ceiling.height(pts) < -p.plane_threshold
+        idx = np.flatnonzero(obstacle)
+        labels = np.full(len(pts), -1, dtype=np.intp)
+        labels[idx] = cluster_points(
+            pts[idx], vox.counts[idx].astype(np.float64), eps=p.eps, min_samples=p.min_samples,
+            voxel=p.cluster_voxel, recluster_eps=p.recluster_eps,
+            max_length=p.split_max_length, max_width=p.split_max_width,
+            group_gap=p.group_gap, group_min_share=p.group_min_share,
+        )
+    with timer.stage("boxes"):
+        clusters = describe_all(pts, vox.counts.astype(np.float64), labels, raw,
+                                labels[vox.inverse], heights, p)
+    with timer.stage("grid"):
+        classes = classify(
+            pts, heights, ground_like, steepness, spec, obstacle_height=p.obstacle_height,
+            robot_height=p.robot_height, max_slope_deg=p.max_slope_deg, hole_depth=p.hole_depth,
+        )
+        grid = traversability(pts, classes, spec, p.safety_radius)
+    with timer.stage("hazards"):
+        found = hz.detect(pts, heights, labels, classes, ground, ceiling, p)
+    return LidarResult(clusters, ground, ceiling, found, True, grid, spec, n_input, n_roi,
+                       len(raw), "", timer.ms)
+
+
+def _plane(fit: PlaneFit | None) -> Plane | None:
+    if fit is None:
+        return None
+    n = fit.normal
+    return Plane(normal=(float(n[0]), float(n[1]), float(n[2])), d=fit.d, inliers=fit.inliers)
+
+
+def to_messages(result: LidarResult, header: Header, params: LidarParams) -> tuple[
+    Clusters, TraversabilityGrid
+]:
+    """The two messages the service publishes for one scan (same header)."""
+    clusters = Clusters(
+        header=header, ground=_plane(result.ground), ceiling=_plane(result.ceiling),
+        clusters=result.clusters, hazards=result.hazards, hazards_known=result.hazards_known,
+        n_input_points=result.n_input, stage_ms=dict(result.stage_ms),
+    )
+    spec = result.grid_spec
+    grid = TraversabilityGrid(
+        header=header, resolution=spec.resolution, origin_x=spec.origin_x,
+        origin_y=spec.origin_y, safety_radius=params.safety_radius, cells=result.grid,
+    )
+    return clusters, grid

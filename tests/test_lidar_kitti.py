@@ -1,0 +1,55 @@
+"""The LiDAR stage on the real KITTI frames, and ``sarbot eval lidar``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from common.datasets.kitti import iter_object_frames
+from services.lidar.evaluate import CLASSES, main
+from services.lidar.pipeline import process
+
+
+def test_the_pedestrian_of_frame_000000_is_found_within_1_m(data: Path) -> None:
+    frame = next(f for f in iter_object_frames(data / "kitti" / "object") if f.name == "000000")
+    (person,) = [lb for lb in frame.labels() if lb.type == "Pedestrian"]
+    truth = frame.label_center_velo(person)
+    result = process(frame.points())
+    nearest = min(result.clusters, key=lambda c: math.dist(c.center[:2], truth[:2]))
+    assert math.dist(nearest.center[:2], truth[:2]) < 1.0
+    assert 1.6 < nearest.height < 2.1  # a 1.89 m person
+    assert nearest.range == pytest.approx(math.hypot(*truth), abs=0.6)
+
+
+def test_eval_json_has_exactly_the_promised_shape_and_meets_the_target(
+    data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([str(data / "kitti" / "object"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) == {"classes", "overall"}
+    assert set(out["classes"]) == set(CLASSES)
+    for figures in [*out["classes"].values(), out["overall"]]:
+        assert set(figures) == {"n", "recall", "median_error_m"}
+    assert out["classes"]["Car"]["n"] == 8 and out["classes"]["Pedestrian"]["n"] == 1
+    assert out["overall"]["n"] == 9
+    assert out["overall"]["recall"] >= 0.9
+    assert out["overall"]["median_error_m"] < 0.5
+
+
+def test_eval_table_reports_the_ground_check(
+    data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([str(data / "kitti" / "object")]) == 0
+    text = capsys.readouterr().out
+    assert "overall" in text and "ground plane vs planes/" in text
+    assert "8/8 frames agree" in text
+
+
+def test_eval_of_a_folder_that_is_not_kitti_fails_with_a_message(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main([str(tmp_path)]) == 2
+    assert "not a KITTI object folder" in capsys.readouterr().err

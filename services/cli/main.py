@@ -35,7 +35,7 @@ EVALS: dict[str, str] = {
     "lidar": "services.lidar.evaluate:main",
     "vision": "services.vision.evaluate:main",
     "fusion": "services.fusion.evaluate:main",
-    "scenarios": "services.fusion.evaluate:scenarios",
+    "scenarios": "services.fusion.scenarios:main",
 }
 
 

@@ -1,0 +1,421 @@
+"""The fusion stage on plain messages, without zenoh: what the service runs on every input.
+
+:class:`Fusion` keeps the state between messages (calibration, odometry, recent frames,
+tracks) and turns
+
+- a 3D scan's Clusters paired with a camera frame's Detections (or with none) into
+  :class:`FusedObjects` and the reports they trigger (victims, obstacles, hazards),
+- a 2D LaserScan paired with a frame into :class:`Openings` and opening reports,
+- a FloorAssessment saying "not accessible" into an inaccessible-area report at once.
+
+Bad input is counted in :attr:`Fusion.counters`, never raised: detections for an image
+size that does not match the calibration (rescaled when only the resolution differs,
+dropped otherwise), clusters behind the camera, invalid ranges in a scan, odometry jumps.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.geometry import invert, transform
+from common.messages import (
+    Calibration,
+    Clusters,
+    CompressedImage,
+    Detection,
+    Detections,
+    FloorAssessment,
+    FusedObject,
+    FusedObjects,
+    Header,
+    LaserScan,
+    Odometry,
+    Opening,
+    Openings,
+    Report,
+    Role,
+    Source,
+    Vec3,
+)
+from services.fusion import associate as assoc
+from services.fusion.openings import door_state, prepare, wall_gaps
+from services.fusion.params import FusionParams
+from services.fusion.reports import ImageBuffer, Reporter, crop_jpeg
+from services.fusion.shapes import Shape, classify_all, size_ranges
+from services.fusion.sync import OdometryBuffer, Pose
+from services.fusion.tracker import Tracker
+from services.fusion.victims import camera_state, camera_usable, possible_victim
+
+#: Detection roles that are places, not objects: they go to the openings, not to clusters.
+PLACE_ROLES = ("door", "window", "stairs")
+#: Label of the obstacles found by vision's floor analysis.
+FLOOR_LABEL = "floor_obstacle"
+#: An oriented box: centre, (length, width, height), yaw of the length axis (base frame).
+OrientedBox = tuple[Vec3, Vec3, float]
+
+
+@dataclass
+class FrameResult:
+    """What one paired input produced."""
+
+    objects: FusedObjects | None = None
+    openings: Openings | None = None
+    reports: list[Report] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """One fused object before tracking: where, what, and from which sensors."""
+
+    label: str
+    role: Role
+    sources: list[Source]
+    confidence: float
+    position: np.ndarray  # base frame
+    distance: float
+    box: OrientedBox
+    image_box: tuple[float, float, float, float] | None
+    possible_victim: bool = False
+    victim_confidence: float = 0.0
+    report_obstacle: bool = False
+
+
+@dataclass(frozen=True)
+class _Where:
+    """A cluster's position, distance and oriented box in the base frame."""
+
+    position: np.ndarray
+    distance: float
+    box: OrientedBox
+
+
+def _vec(v: np.ndarray) -> Vec3:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+class Fusion:
+    """Fusion state and steps for one robot (see the module docstring)."""
+
+    def __init__(self, robot_id: str, params: FusionParams | None = None,
+                 calibration: Calibration | None = None, run_id: str | None = None) -> None:
+        self.robot_id = robot_id
+        self.params = p = params or FusionParams()
+        self.calibration = calibration
+        self.odometry = OdometryBuffer(p.odom_buffer_s, p.odom_max_gap, p.odom_max_speed,
+                                       p.odom_max_yaw_rate)
+        self.images = ImageBuffer(p.image_buffer)
+        self.objects = Tracker(p.gate, p.min_hits, p.max_age, p.smoothing)
+        self.openings = Tracker(p.gate, p.min_hits, p.max_age, p.smoothing)
+        self.hazards = Tracker(p.hazard_gate, p.min_hits, p.max_age, p.smoothing)
+        self.reporter = Reporter(robot_id, run_id)
+        self.counters: dict[str, int] = {}
+        self._ranges = size_ranges(p)
+        self._floor: FloorAssessment | None = None
+        self._last_inaccessible: np.ndarray | None = None
+        self._seq = {"objects": 0, "openings": 0}
+
+    # --- bookkeeping -------------------------------------------------------------------
+
+    def count(self, name: str, n: int = 1) -> None:
+        if n:
+            self.counters[name] = self.counters.get(name, 0) + n
+
+    def _header(self, stamp: float, stream: str) -> Header:
+        self._seq[stream] += 1
+        return Header(stamp=stamp, frame_id="base", seq=self._seq[stream], robot_id=self.robot_id)
+
+    def _pose(self, stamp: float) -> Pose:
+        pose = self.odometry.pose_at(stamp)
+        if pose.status in ("none", "stale"):
+            self.count(f"odometry_{pose.status}")
+        return pose
+
+    # --- inputs without output ----------------------------------------------------------
+
+    def add_odometry(self, odom: Odometry) -> None:
+        before = (self.odometry.resets, self.odometry.rejected)
+        if self.odometry.add(odom):
+            self.count("odometry_jumps")
+        self.count("odometry_resets", self.odometry.resets - before[0])
+        self.count("odometry_rejected", self.odometry.rejected - before[1])
+
+    def add_image(self, image: CompressedImage) -> None:
+        self.images.add(image)
+
+    # --- camera detections ----------------------------------------------------------------
+
+    def detection_boxes(self, det: Detections, calib: Calibration) -> np.ndarray | None:
+        """M×4 boxes in the calibration's pixels, or None for a frame of another shape.
+
+        A frame at another resolution with the same aspect (a camera streaming half size)
+        is rescaled and counted; any other mismatch is dropped and counted.
+        """
+        boxes = np.array([d.box for d in det.detections], dtype=np.float64).reshape(-1, 4)
+        sx = calib.image_width / det.image_width
+        sy = calib.image_height / det.image_height
+        if sx == 1.0 and sy == 1.0:
+            return boxes
+        if abs(sx / sy - 1.0) > self.params.size_tolerance:
+            self.count("detections_size_mismatch")
+            return None
+        self.count("detections_rescaled")
+        return boxes * np.array([sx, sy, sx, sy])
+
+    def camera_inputs(self, det: Detections | None, calib: Calibration, count: bool = True
+                      ) -> tuple[str, bool, list[Detection], np.ndarray]:
+        """(camera state, usable, its detections, their boxes in calibration pixels);
+        ``count`` adds a frame without a usable camera to the counters."""
+        state = camera_state(det)
+        if det is None or not camera_usable(state, self.params):
+            if count:
+                self.count("frames_without_camera" if det is None else f"frames_{state}")
+            return state, False, [], np.zeros((0, 4))
+        boxes = self.detection_boxes(det, calib)
+        if boxes is None:
+            return "size_mismatch", False, [], np.zeros((0, 4))
+        return state, True, list(det.detections), boxes
+
+    # --- objects ----------------------------------------------------------------------------
+
+    def fuse(self, clusters: Clusters, det: Detections | None) -> FrameResult:
+        """One 3D scan with its camera frame (or None) → FusedObjects and reports."""
+        calib = self.calibration
+        if calib is None:
+            self.count("no_calibration")
+            return FrameResult()
+        p = self.params
+        state, camera_ok, dets, det_boxes = self.camera_inputs(det, calib)
+        t_base = assoc.t_base_from(calib, clusters.header.frame_id)
+        t_cam = assoc.t_cam_from(calib, clusters.header.frame_id)
+        cl = clusters.clusters
+        proj = assoc.project_boxes(assoc.box_corners(cl), calib.P, t_cam, calib.image_width,
+                                   calib.image_height, p.min_depth)
+        self.count("clusters_behind_camera", int(proj.behind.sum()))
+        # the detector's boxes first, then vision's floor obstacles for the clusters left over
+        objs = [(d, det_boxes[j]) for j, d in enumerate(dets) if d.role not in PLACE_ROLES]
+        if camera_ok:
+            objs += self.floor_detections(clusters.header.stamp, calib)
+        n_yolo = sum(d.label != FLOOR_LABEL for d, _ in objs)
+        boxes = np.array([b for _, b in objs]).reshape(-1, 4)
+        by_cluster = {m.cluster: (m.detection, m.iou) for m in assoc.match(
+            proj.boxes, proj.visible, boxes[:n_yolo], p.min_iou, p.centre_weight)}
+        free = proj.visible.copy()
+        free[list(by_cluster)] = False
+        by_cluster |= {m.cluster: (n_yolo + m.detection, m.iou) for m in assoc.match(
+            proj.boxes, free, boxes[n_yolo:], p.min_iou, p.centre_weight)}
+        obs: list[Observation] = []
+        centres = transform(t_base, np.array([c.center for c in cl]).reshape(-1, 3))
+        obb = transform(t_base, np.array([c.obb_center for c in cl]).reshape(-1, 3))
+        turn = math.atan2(t_base[1, 0], t_base[0, 0])
+        for i, (c, shape) in enumerate(zip(cl, classify_all(cl, p, self._ranges), strict=True)):
+            where = _Where(centres[i], c.range,
+                           (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)))
+            if i in by_cluster:
+                j, iou = by_cluster[i]
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou))
+            else:
+                obs.append(self._lidar_only(where, shape, camera_ok and bool(proj.visible[i])))
+        matched = {j for j, _ in by_cluster.values()}
+        # a floor obstacle no cluster corroborates, where a 3D scan covered the floor, is
+        # dropped: vision's floor analysis alone is too noisy (README, measured)
+        lidar_saw = clusters.n_input_points > 0
+        lonely = [j for j in range(len(objs))
+                  if j not in matched and not (lidar_saw and objs[j][0].label == FLOOR_LABEL)]
+        if lonely:
+            obs += self._camera_only(clusters, [objs[j][0] for j in lonely], boxes[lonely], calib)
+        pose = self._pose(clusters.header.stamp)
+        header = self._header(clusters.header.stamp, "objects")
+        result = self._track_objects(obs, header, pose, camera_ok, state)
+        result.reports += self._hazards(clusters, t_base, pose, header)
+        return result
+
+    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float) -> Observation:
+        conf = min(1.0, d.score + (1.0 - d.score) * 0.5 * iou)  # the LiDAR corroborates the box
+        return Observation(
+            label=d.label, role=d.role, sources=["camera", "lidar3d"], confidence=conf,
+            position=where.position, distance=where.distance, box=where.box, image_box=_box2d(box),
+            victim_confidence=conf if d.role == "victim" else 0.0, report_obstacle=d.role == "obstacle",
+        )
+
+    def _lidar_only(self, where: _Where, shape: Shape, seen: bool) -> Observation:
+        """A cluster no box explains. Where the camera looked and found no person, a person
+        shape is less likely one: its confidence is scaled by ``unconfirmed_victim_factor``."""
+        flag, vconf = possible_victim(shape, self.params, 1.0 if not seen else
+                                      self.params.unconfirmed_victim_factor)
+        role: Role = "victim" if flag else ("unknown" if shape.label in ("structure", "unknown")
+                                            else "obstacle")
+        return Observation(
+            label=shape.label, role=role, sources=["lidar3d"],
+            confidence=vconf if flag else shape.confidence,
+            position=where.position, distance=where.distance, box=where.box, image_box=None,
+            possible_victim=flag,
+            victim_confidence=vconf, report_obstacle=role == "obstacle",
+        )
+
+    def _camera_only(self, clusters: Clusters, dets: Sequence[Detection], boxes: np.ndarray,
+                     calib: Calibration) -> list[Observation]:
+        """Boxes no cluster explains, placed where their bottom edge meets the ground plane,
+        pushed back by the label's typical half depth (a box's bottom edge is its near side)."""
+        if clusters.ground is None:
+            self.count("camera_only_without_ground", len(dets))
+            return []
+        t_base = assoc.t_base_from(calib, clusters.header.frame_id)
+        t_cam = assoc.t_cam_from(calib, clusters.header.frame_id)
+        n_cam, d_cam = assoc.plane_in(clusters.ground, invert(t_cam))
+        feet = np.column_stack([(boxes[:, 0] + boxes[:, 2]) / 2.0, boxes[:, 3]])
+        on_ground = assoc.ground_points(feet, calib.P, n_cam, d_cam)
+        t_base_cam = t_base @ invert(t_cam)
+        cam_origin = t_base_cam[:3, 3]
+        n_base = t_base_cam[:3, :3] @ n_cam
+        out = []
+        for d, box, x in zip(dets, boxes, on_ground, strict=True):
+            if not np.isfinite(x).all():
+                continue
+            pb = transform(t_base_cam, x[None])[0]
+            ray = pb - cam_origin
+            ray -= (ray @ n_base) * n_base
+            norm = float(np.linalg.norm(ray))
+            if norm < 1e-6 or norm > self.params.camera_only_max_range:
+                continue
+            half = self.params.camera_half_depth.get(d.label, self.params.camera_default_half_depth)
+            centre = pb + ray / norm * half
+            out.append(Observation(
+                label=d.label, role=d.role, sources=["camera"], confidence=d.score * 0.8,
+                position=centre, distance=float(np.linalg.norm(pb)),
+                box=(_vec(centre), (0.0, 0.0, 0.0), 0.0), image_box=_box2d(box),
+                victim_confidence=d.score * 0.8 if d.role == "victim" else 0.0,
+                report_obstacle=d.role == "obstacle",
+            ))
+        return out
+
+    def floor_detections(self, stamp: float, calib: Calibration) -> list[tuple[Detection, np.ndarray]]:
+        """Vision's floor obstacles (paper 000's floor pattern analysis) of the frame at
+        ``stamp``, as obstacle boxes in calibration pixels."""
+        floor = self._floor
+        if floor is None or not floor.obstacles or abs(floor.header.stamp - stamp) > self.params.slop():
+            return []
+        s = np.array([calib.image_width / floor.image_width, calib.image_height / floor.image_height] * 2)
+        return [(Detection(class_id=0, label=FLOOR_LABEL, role="obstacle", score=floor.confidence,
+                           box=o.box), np.array(o.box, dtype=np.float64) * s) for o in floor.obstacles]
+
+    def _track_objects(self, obs: list[Observation], header: Header, pose: Pose, camera_ok: bool,
+                       state: str) -> FrameResult:
+        stamp = header.stamp
+        site = transform(pose.matrix, np.array([o.position for o in obs]).reshape(-1, 3))
+        tracks = self.objects.update(site, stamp)
+        objects, reports = [], []
+        for o, t, ps in zip(obs, tracks, site, strict=True):
+            t.vote(o.role, o.confidence * (2.0 if "camera" in o.sources else 1.0))
+            centre, size, yaw = o.box
+            fo = FusedObject(
+                track_id=t.id, label=o.label, role=o.role, sources=o.sources,
+                confidence=min(1.0, max(0.0, o.confidence)), position_base=_vec(o.position),
+                position_site=_vec(ps), distance=max(0.0, o.distance), box_center=centre,
+                box_size=size, box_yaw=yaw, image_box=o.image_box, possible_victim=o.possible_victim,
+                victim_confidence=min(1.0, max(0.0, o.victim_confidence)),
+            )
+            objects.append(fo)
+            if not self.objects.confirmed(t):
+                continue
+            best = t.best()
+            # a possible (LiDAR-only) victim is reported once, and again when the camera confirms it
+            level = "victim:possible" if o.possible_victim else "victim:confirmed"
+            if best == "victim" and o.role == "victim" and level not in t.reported and \
+                    "victim:confirmed" not in t.reported:
+                t.reported.add(level)
+                reports.append(self.reporter.victim(fo, header, self._crop(fo, stamp)))
+            elif best == "obstacle" and o.report_obstacle and "obstacle" not in t.reported:
+                t.reported.add("obstacle")
+                reports.append(self.reporter.obstacle(fo, header))
+        msg = FusedObjects(header=header, objects=objects, camera_used=camera_ok, camera_state=state)
+        return FrameResult(objects=msg, reports=reports)
+
+    def _crop(self, obj: FusedObject, stamp: float) -> bytes | None:
+        calib = self.calibration
+        image = self.images.nearest(stamp)
+        if obj.image_box is None or image is None or calib is None:
+            return None
+        if abs(image.header.stamp - stamp) > max(self.params.slop(), self.params.frame_period):
+            return None
+        return crop_jpeg(image, obj.image_box, (calib.image_width, calib.image_height),
+                         self.params.crop_margin, self.params.crop_quality)
+
+    def _hazards(self, clusters: Clusters, t_base: np.ndarray, pose: Pose, header: Header
+                 ) -> list[Report]:
+        hz = clusters.hazards
+        if not hz:
+            return []
+        base = transform(t_base, np.array([h.position for h in hz]))
+        site = transform(pose.matrix, base)
+        tracks = self.hazards.update(site, header.stamp, [h.kind for h in hz])
+        out = []
+        for h, t, ps in zip(hz, tracks, site, strict=True):
+            if self.hazards.confirmed(t) and "hazard" not in t.reported:
+                t.reported.add("hazard")
+                out.append(self.reporter.hazard(h, _vec(ps), t.id, header))
+        return out
+
+    # --- floor ------------------------------------------------------------------------------
+
+    def add_floor(self, floor: FloorAssessment) -> list[Report]:
+        """Keep the floor; an inaccessible one is reported at once (paper 000 sends it
+        straight to the server), again only after the robot moved ``inaccessible_spacing``."""
+        self._floor = floor
+        if floor.accessible:
+            self._last_inaccessible = None
+            return []
+        pose = self._pose(floor.header.stamp)
+        here = pose.matrix[:3, 3]
+        last = self._last_inaccessible
+        if last is not None and np.linalg.norm(here[:2] - last[:2]) < self.params.inaccessible_spacing:
+            return []
+        self._last_inaccessible = here.copy()
+        ahead = transform(pose.matrix, np.array([[self.params.inaccessible_ahead, 0.0, 0.0]]))[0]
+        header = Header(stamp=floor.header.stamp, frame_id="site", robot_id=self.robot_id)
+        return [self.reporter.inaccessible(floor, _vec(ahead), header)]
+
+    # --- openings ---------------------------------------------------------------------------
+
+    def openings_for(self, scan: LaserScan, det: Detections | None) -> FrameResult:
+        """One 2D scan with its camera frame (or None) → Openings and opening reports."""
+        calib = self.calibration
+        if calib is None:
+            self.count("no_calibration")
+            return FrameResult()
+        p = self.params
+        beams = prepare(scan, calib)
+        self.count("scan_invalid_ranges", beams.invalid)
+        robot_width = p.robot_width or calib.robot_width
+        _, _, dets, boxes = self.camera_inputs(det, calib, count=False)  # counted per 3D scan
+        found: list[Opening] = []
+        for d, box in zip(dets, boxes, strict=True):
+            if d.role in p.opening_kinds:
+                o = door_state(beams, _box2d(box), d.role, p, robot_width)
+                if o is not None:
+                    found.append(o)
+        found += wall_gaps(beams, p, robot_width, [(o.bearing_right, o.bearing_left) for o in found])
+        stamp = scan.header.stamp
+        t_base_l2d = calib.T_base_lidar3d @ invert(calib.T_cam_lidar3d) @ calib.T_cam_lidar2d
+        pose = self._pose(stamp)
+        base = transform(t_base_l2d, np.array([o.position_base for o in found]).reshape(-1, 3))
+        site = transform(pose.matrix, base)
+        tracks = self.openings.update(site, stamp, ["opening"] * len(found))
+        header = self._header(stamp, "openings")
+        out, reports = [], []
+        for o, t, pb, ps in zip(found, tracks, base, site, strict=True):
+            t.observe_state(o.state, p.state_hits)
+            o = o.model_copy(update={"position_base": _vec(pb), "position_site": _vec(ps),
+                                     "track_id": t.id})
+            out.append(o)
+            if self.openings.confirmed(t) and t.state is not None and t.state != t.reported_state:
+                t.reported_state = t.state
+                reports.append(self.reporter.opening(o.model_copy(update={"state": t.state}), header))
+        return FrameResult(openings=Openings(header=header, openings=out), reports=reports)
+
+
+def _box2d(box: np.ndarray | Sequence[float]) -> tuple[float, float, float, float]:
+    return (float(box[0]), float(box[1]), float(box[2]), float(box[3]))

@@ -1,0 +1,136 @@
+"""Every tunable of the fusion stage, validated once, shared by the algorithms and the service."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class FusionParams(BaseModel):
+    """Algorithm parameters (SI units; angles in radians unless the name says ``_deg``).
+
+    The service's settings inherit these fields, so each one is also a setting
+    (``--sync-slop 0.03``, ``SARBOT_OPEN_THRESHOLD=0.5``, a config file section).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    # --- time synchronisation -----------------------------------------------------------
+    frame_period: float = Field(default=0.1, gt=0, description="camera/LiDAR frame period, s")
+    sync_slop: float | None = Field(
+        default=None, gt=0, description="max |stamp difference| of a pair, s (default: half a period)"
+    )
+    sync_timeout: float = Field(
+        default=0.3, gt=0, description="wait this long (wall clock) for a frame, then fuse without it"
+    )
+    sync_buffer_s: float = Field(default=2.0, gt=0, description="keep this much of each stream, s")
+    odom_buffer_s: float = Field(default=10.0, gt=0, description="odometry history kept, s")
+    odom_max_gap: float = Field(
+        default=0.5, gt=0, description="hold the pose this long past the newest odometry, s"
+    )
+    odom_max_speed: float = Field(default=3.0, gt=0, description="faster is a jump, m/s")
+    odom_max_yaw_rate: float = Field(default=6.0, gt=0, description="faster is a jump, rad/s")
+
+    # --- camera × 3D LiDAR --------------------------------------------------------------
+    min_iou: float = Field(default=0.15, ge=0, le=1, description="a match needs this IoU")
+    centre_weight: float = Field(
+        default=0.05, ge=0, le=1,
+        description="paper 000's nearest-to-centre rule: cost per box diagonal of centre offset",
+    )
+    min_depth: float = Field(default=0.1, gt=0, description="camera near plane for projection, m")
+    size_tolerance: float = Field(
+        default=0.02, ge=0, le=0.5,
+        description="detections for another image size are rescaled if the aspect matches this well",
+    )
+    degraded_reasons: list[str] = Field(
+        default_factory=lambda: ["dark", "smoke"],
+        description="image-quality reasons that make the camera blind",
+    )
+    camera_only_max_range: float = Field(
+        default=40.0, gt=0, description="camera-only objects farther than this are dropped, m"
+    )
+    camera_half_depth: dict[str, float] = Field(
+        default_factory=lambda: {"person": 0.2, "bicycle": 0.6, "motorbike": 0.6, "car": 1.2,
+                                 "truck": 2.0, "bus": 2.5},
+        description="camera only: the centre lies this far behind the box's bottom edge, m",
+    )
+    camera_default_half_depth: float = Field(default=0.3, ge=0, description="other labels, m")
+
+    # --- LiDAR-only classes and victims ---------------------------------------------------
+    person_min_height: float = Field(default=0.9, gt=0, description="standing person, m")
+    person_max_height: float = Field(default=2.1, gt=0, description="standing person, m")
+    person_max_footprint: float = Field(default=1.2, gt=0, description="standing: longest side, m")
+    lying_max_height: float = Field(default=0.6, gt=0, description="lying person: top above floor, m")
+    lying_min_length: float = Field(default=1.0, gt=0, description="lying person, m")
+    lying_max_length: float = Field(default=2.3, gt=0, description="lying person, m")
+    lying_max_width: float = Field(default=1.0, gt=0, description="lying person, m")
+    min_points: int = Field(default=15, ge=1, description="fewer points: too sparse to classify")
+    victim_min_confidence: float = Field(
+        default=0.5, ge=0, le=1, description="LiDAR-only clusters this person-like are possible victims"
+    )
+    unconfirmed_victim_factor: float = Field(
+        default=0.6, ge=0, le=1,
+        description="person shapes the camera saw without a person box keep this share of confidence",
+    )
+    min_thickness: float = Field(
+        default=0.08, ge=0, description="thinner clusters are surfaces (wall pieces, panels), m"
+    )
+    structure_min_height: float = Field(
+        default=2.2, gt=0, description="clusters this tall are walls/structure, not obstacles, m"
+    )
+    structure_min_length: float = Field(
+        default=4.5, gt=0, description="clusters this long are walls/structure, not obstacles, m"
+    )
+
+    # --- openings (paper 001) -------------------------------------------------------------
+    open_threshold: float = Field(default=0.4, gt=0, description="eq. 8: OPEN if a difference exceeds")
+    state_rule: str = Field(
+        default="wall_line",
+        description="'paper': eq. 8 on the span means; 'wall_line': depth behind the neighbours' wall",
+    )
+    wall_tolerance: float = Field(default=0.06, gt=0, description="a beam this near the wall is on it, m")
+    recess_min: float = Field(
+        default=0.025, gt=0, description="a closed leaf set back this much shows its edges, m"
+    )
+    robot_width: float | None = Field(
+        default=None, gt=0, description="passable if wider (default: the calibration's robot_width), m"
+    )
+    passage_margin: float = Field(default=0.05, ge=0, description="clearance each side, m")
+    gap_min_width: float = Field(default=0.6, gt=0, description="wall gaps narrower are ignored, m")
+    gap_max_width: float = Field(default=2.5, gt=0, description="wall gaps wider are ignored, m")
+    gap_min_wall_beams: int = Field(default=4, ge=2, description="wall beams needed each side of a gap")
+    opening_kinds: list[str] = Field(
+        default_factory=lambda: ["door", "window"], description="detection roles whose state is checked"
+    )
+
+    # --- tracking and reports ------------------------------------------------------------
+    gate: float = Field(default=1.0, gt=0, description="track gating distance, m")
+    min_hits: int = Field(default=3, ge=1, description="observations before a track is confirmed")
+    max_age: float = Field(default=2.0, gt=0, description="unseen this long (sensor time), dropped, s")
+    smoothing: float = Field(default=0.5, gt=0, le=1, description="weight of a new position")
+    state_hits: int = Field(default=2, ge=1, description="an opening's new state must repeat")
+    hazard_gate: float = Field(default=1.5, gt=0, description="hazard tracks gating, m")
+    inaccessible_ahead: float = Field(
+        default=1.5, ge=0, description="an inaccessible area is reported this far ahead, m"
+    )
+    inaccessible_spacing: float = Field(
+        default=2.0, gt=0, description="report again after moving this far while still blocked, m"
+    )
+    crop_margin: float = Field(default=0.15, ge=0, le=1, description="victim crop margin, share of box")
+    crop_quality: int = Field(default=85, ge=10, le=100, description="victim crop JPEG quality")
+    image_buffer: int = Field(default=8, ge=1, le=64, description="camera frames kept for crops")
+
+    @model_validator(mode="after")
+    def _check(self) -> FusionParams:
+        if self.state_rule not in ("paper", "wall_line"):
+            raise ValueError("state_rule must be 'paper' or 'wall_line'")
+        if self.person_min_height >= self.person_max_height:
+            raise ValueError("person_min_height must be below person_max_height")
+        if self.lying_min_length >= self.lying_max_length:
+            raise ValueError("lying_min_length must be below lying_max_length")
+        if self.gap_min_width >= self.gap_max_width:
+            raise ValueError("gap_min_width must be below gap_max_width")
+        return self
+
+    def slop(self) -> float:
+        """Pairing tolerance: the setting, else half a frame period."""
+        return self.sync_slop if self.sync_slop is not None else self.frame_period / 2.0

@@ -1,0 +1,160 @@
+"""What a cluster's size says it is, when no camera label is at hand.
+
+A low-cost 3D LiDAR shows the extent of an object, not its look (paper 000), so a cluster
+is classified by its height above the ground and the length and width of its oriented
+box (paper 002 filters clusters "by size and shape" the same way). Each class is one or
+more size ranges; a dimension inside its range scores 1 and the score falls linearly to
+0 within ``MARGIN`` outside it, so a cluster at a boundary gets a low confidence rather
+than a hard flip; below ``MIN_FIT`` no class is given (``obstacle``). Too few points
+classify as ``unknown``.
+
+Walls reach the ceiling or run long: those are ``structure`` (taller than
+``structure_min_height`` or longer than ``structure_min_length``), never an obstacle or a
+person; so are flat clusters (thinner than ``min_thickness``) that line up into a long wall
+(:func:`wall_pieces`). Any other flat cluster (a panel, a box seen face-on) is an obstacle,
+never a person.
+The person ranges come from :class:`FusionParams` (standing, lying); vehicle and cyclist
+ranges are road-user sizes (KITTI's classes), used for labelling and the KITTI evaluation.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+
+from common.messages import Cluster
+from services.fusion.params import FusionParams
+
+MARGIN = 0.15  # m of soft boundary on every range
+MIN_FIT = 0.5  # a class fitting worse than this is no label: the cluster is an obstacle
+
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True)
+class SizeRange:
+    """Height above ground, oriented-box length (the longer side) and width."""
+
+    height: Range
+    length: Range
+    width: Range
+
+
+@dataclass(frozen=True)
+class Shape:
+    label: str  # person, person_lying, vehicle, cyclist, structure, obstacle, unknown
+    confidence: float
+
+    @property
+    def is_person(self) -> bool:
+        return self.label in ("person", "person_lying")
+
+
+_ROAD: dict[str, tuple[SizeRange, ...]] = {
+    # a car seen whole (long), end-on (wide), or a sparse far one (low and longish)
+    "vehicle": (
+        SizeRange((1.0, 2.4), (2.3, 6.5), (0.0, 2.6)),
+        SizeRange((1.0, 2.4), (1.1, 6.5), (1.1, 2.6)),
+        SizeRange((0.9, 1.55), (1.3, 6.5), (0.0, 2.6)),
+    ),
+    "cyclist": (SizeRange((1.4, 2.1), (1.2, 2.3), (0.0, 1.0)),),
+}
+
+
+def _soft(values: np.ndarray, rng: Range) -> np.ndarray:
+    lo, hi = rng
+    gap = np.maximum(lo - values, values - hi)
+    return np.clip(1.0 - np.maximum(gap, 0.0) / MARGIN, 0.0, 1.0)
+
+
+def size_ranges(params: FusionParams) -> dict[str, tuple[SizeRange, ...]]:
+    """Every class's ranges; persons from the parameters."""
+    return {
+        "person": (SizeRange((params.person_min_height, params.person_max_height),
+                             (0.0, params.person_max_footprint), (0.0, 1.0)),),
+        "person_lying": (SizeRange((0.15, params.lying_max_height),
+                                   (params.lying_min_length, params.lying_max_length),
+                                   (0.0, params.lying_max_width)),),
+        **_ROAD,
+    }
+
+
+def dimensions(clusters: Sequence[Cluster]) -> np.ndarray:
+    """N×3 (height above ground, length, width) with length ≥ width."""
+    a = np.array([(c.height, c.obb_size[0], c.obb_size[1]) for c in clusters], dtype=np.float64)
+    a = a.reshape(-1, 3)
+    return np.column_stack([a[:, 0], a[:, 1:].max(axis=1), a[:, 1:].min(axis=1)])
+
+
+def classify_all(clusters: Sequence[Cluster], params: FusionParams,
+                 ranges: dict[str, tuple[SizeRange, ...]] | None = None) -> list[Shape]:
+    """The best-fitting class of each cluster and its confidence (0..1), scaled by point support."""
+    if not clusters:
+        return []
+    dims = dimensions(clusters)
+    h, l, w = dims[:, 0], dims[:, 1], dims[:, 2]
+    table = ranges or size_ranges(params)
+    labels = list(table)
+    scores = np.stack([
+        np.max([_soft(h, r.height) * _soft(l, r.length) * _soft(w, r.width) for r in table[k]], axis=0)
+        for k in labels
+    ], axis=1)
+    best = scores.argmax(axis=1)
+    points = np.array([c.n_points for c in clusters], dtype=np.float64)
+    support = np.minimum(1.0, points / (3.0 * params.min_points))
+    flat = w < params.min_thickness
+    wall = wall_pieces(clusters, flat, params.structure_min_length)
+    out = []
+    for i in range(len(clusters)):
+        if points[i] < params.min_points:
+            out.append(Shape("unknown", 0.0))
+        elif h[i] >= params.structure_min_height or l[i] >= params.structure_min_length or wall[i]:
+            out.append(Shape("structure", 1.0))
+        elif flat[i] or scores[i, best[i]] < MIN_FIT:  # a panel or a box's face: not a person
+            out.append(Shape("obstacle", float(support[i])))
+        else:
+            out.append(Shape(labels[best[i]], float(scores[i, best[i]] * (0.5 + 0.5 * support[i]))))
+    return out
+
+
+def wall_pieces(clusters: Sequence[Cluster], flat: np.ndarray, min_length: float,
+                max_angle_deg: float = 10.0, max_offset: float = 0.15, max_gap: float = 1.0) -> np.ndarray:
+    """Which flat clusters are pieces of one long wall: chains of flat clusters lying on one
+    line (directions within ``max_angle_deg``, centres within ``max_offset`` of each other's
+    line, ends within ``max_gap``) that together reach ``min_length``. A sparse LiDAR cuts a
+    wall into pieces of an object's size; joined up, they are a wall again."""
+    idx = np.flatnonzero(flat)
+    out = np.zeros(len(clusters), dtype=bool)
+    if len(idx) < 2:
+        return out
+    thin = [clusters[int(i)] for i in idx]
+    c = np.array([k.obb_center[:2] for k in thin])
+    yaw = np.array([k.obb_yaw for k in thin])
+    half = np.array([max(k.obb_size[0], k.obb_size[1]) for k in thin]) / 2.0
+    u = np.column_stack([np.cos(yaw), np.sin(yaw)])
+    rel = c[None, :, :] - c[:, None, :]  # [i, j]: j's centre seen from i
+    along = np.einsum("ijk,ik->ij", rel, u)
+    across = np.abs(np.einsum("ijk,ik->ij", rel, np.column_stack([-u[:, 1], u[:, 0]])))
+    parallel = np.abs(np.sin(yaw[:, None] - yaw[None, :])) < np.sin(np.radians(max_angle_deg))
+    near = np.abs(along) - half[:, None] - half[None, :] < max_gap
+    linked = parallel & (np.maximum(across, across.T) < max_offset) & near
+    _, group = connected_components(csr_matrix(linked), directed=False)
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        if len(members) < 2:
+            continue
+        base, axis = c[members[0]], u[members[0]]
+        t = (c[members] - base) @ axis
+        extent = float((t + half[members]).max() - (t - half[members]).min())
+        if extent >= min_length:
+            out[idx[members]] = True
+    return out
+
+
+def classify(cluster: Cluster, params: FusionParams) -> Shape:
+    """One cluster's class (see :func:`classify_all`)."""
+    return classify_all([cluster], params)[0]

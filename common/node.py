@@ -21,6 +21,7 @@ from __future__ import annotations
 import inspect
 import json
 import os
+import queue
 import signal
 import threading
 import time
@@ -170,14 +171,19 @@ class Incoming:
 
 
 class _Worker:
-    """A queue fed from zenoh callbacks and drained by one thread (never in the callback)."""
+    """A queue fed from zenoh callbacks and drained by one thread (never in the callback).
+
+    Items sit in a deque (bounded for ``latest``); a C-level ``SimpleQueue`` only wakes the
+    thread. Measured: a ``threading.Condition`` hand-off per sample halved the rate a typed
+    subscriber sustained at 2 MiB, this one does not.
+    """
 
     def __init__(self, name: str, node: Node, depth: int | None) -> None:
         self.name = name
         self._node = node
         self._queue: deque[Any] = deque(maxlen=depth)
         self._depth = depth
-        self._cond = threading.Condition()
+        self._wake: queue.SimpleQueue[None] = queue.SimpleQueue()
         self.received = 0
         self.dropped = 0
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
@@ -186,33 +192,36 @@ class _Worker:
         self._thread.start()
 
     def push(self, item: Any) -> None:
-        with self._cond:
-            limit = self._depth or MAX_BACKLOG
-            if len(self._queue) >= limit:
-                self.dropped += 1
-                if self._depth is None:
-                    self._queue.popleft()
-            self._queue.append(item)
-            self.received += 1
-            self._cond.notify()
+        q = self._queue
+        if self._depth is not None:
+            if len(q) >= self._depth:
+                self.dropped += 1  # the deque's maxlen drops the oldest
+        elif len(q) >= MAX_BACKLOG:
+            self.dropped += 1
+            q.popleft()
+        q.append(item)
+        self.received += 1
+        self._wake.put(None)
 
     def backlog(self) -> int:
         return len(self._queue)
 
     def _loop(self) -> None:
         stop = self._node._stop
-        while True:
-            with self._cond:
-                while not self._queue and not stop.is_set():
-                    self._cond.wait(0.1)
-                if stop.is_set():
-                    return
-                item = self._queue.popleft()
-            self.process(item)
+        while not stop.is_set():
+            try:
+                self._wake.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            while not stop.is_set():
+                try:
+                    item = self._queue.popleft()
+                except IndexError:
+                    break
+                self.process(item)
 
     def wake(self) -> None:
-        with self._cond:
-            self._cond.notify_all()
+        self._wake.put(None)
 
     def join(self, timeout: float) -> None:
         if self._thread.is_alive():
@@ -243,11 +252,12 @@ class Subscription(_Worker, Generic[M]):
         self._sub = node.session.declare_subscriber(key, self._on_sample)
         self.start()
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread: copy and hand over
-        if sample.kind != zenoh.SampleKind.PUT:
-            return
-        self.push(Incoming(str(sample.key_expr), sample.payload.to_bytes(),
-                           str(sample.encoding), time.time()))
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        # zenoh thread: only hand the sample over. The payload is copied out by the worker,
+        # which keeps zenoh's receive thread free (measured: copying here cost ~25 % of the
+        # rate at 2 MiB) and never copies a frame the ``latest`` ring drops anyway.
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.push(sample)
 
     def _fail(self, what: str, key: str, reason: str) -> None:
         self.last_error = f"{what}: {reason}"
@@ -256,7 +266,9 @@ class Subscription(_Worker, Generic[M]):
         if ok:
             self._node.log.warning(what, key=key, reason=reason, suppressed=suppressed)
 
-    def process(self, item: Incoming) -> None:
+    def process(self, sample: zenoh.Sample) -> None:
+        item = Incoming(str(sample.key_expr), sample.payload.to_bytes(), str(sample.encoding),
+                        time.time())
         tagged = kind_from_encoding(item.encoding)
         try:
             if tagged is not None and tagged[0] != self.kind.KIND:

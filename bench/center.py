@@ -27,7 +27,6 @@ import contextlib
 import json
 import os
 import random
-import socket
 import sqlite3
 import statistics
 import subprocess
@@ -48,6 +47,7 @@ from common import keys  # noqa: E402
 from common.codec import encode  # noqa: E402
 from common.config import NodeSettings  # noqa: E402
 from common.messages import Header, IngestAck, Report  # noqa: E402
+from common.net import free_port
 from common.node import get, open_session  # noqa: E402
 from services.center.params import parse_params  # noqa: E402
 from services.center.store import OBJECT_QUERIES, Store  # noqa: E402
@@ -64,11 +64,6 @@ SELECTORS = (
     "map?bbox=0,0,100,100",
 )
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def make_report(rng: random.Random, rid: str, things: list[tuple[float, float, str]],

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -36,16 +35,12 @@ import numpy as np
 from common import keys
 from common.config import NodeSettings
 from common.messages import REPORT_KINDS, Header, Report
+from common.net import free_port
 from common.node import Node
 
 REPO = Path(__file__).resolve().parent.parent
 TICK = os.sysconf("SC_CLK_TCK")
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def ep(port: int) -> str:

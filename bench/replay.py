@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -34,6 +33,7 @@ from common.config import NodeSettings
 from common.data import data_root
 from common.datasets.images import JpegCache
 from common.messages import Calibration, CompressedImage, Message, PointCloud
+from common.net import free_port
 from common.node import Node, open_session
 from services.replay.player import NodeSink, PlayOptions, Qos, play
 from services.replay.sources import Names, kitti_object_recording
@@ -160,11 +160,6 @@ def measure(port: int, frames: int, publish: Any) -> dict[str, float]:
         raise RuntimeError(f"only {result['frames']} of {frames} frames arrived")
     return result
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def main() -> None:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import statistics
 import subprocess
 import sys
@@ -30,6 +29,7 @@ import zenoh
 from common.codec import encode
 from common.config import NodeSettings
 from common.messages import Header, PointCloud
+from common.net import free_port
 from common.node import Node, open_session
 
 REPO = Path(__file__).resolve().parent.parent
@@ -218,11 +218,6 @@ def round_trip(mode: str, port: int, count: int) -> dict[str, float]:
     pong.wait(10)
     return result
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def main() -> None:

@@ -14,7 +14,6 @@ import json
 import math
 import shutil
 import signal
-import socket
 import sys
 import tempfile
 import threading
@@ -26,6 +25,7 @@ import zenoh
 
 from common import keys
 from common.config import NodeSettings
+from common.net import free_port
 from common.node import get, open_session
 from services.launcher.cli import UpSettings, endpoint, plan
 from services.launcher.supervisor import Supervisor
@@ -34,11 +34,6 @@ from services.launcher.supervisor import Supervisor
 FOUND_WITHIN_M = 1.5
 DEFAULT_SCENE = "deploy/scenes/default.yaml"
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def query(session: zenoh.Session, selector: str, timeout: float = 5.0) -> dict[str, Any] | None:

@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("services.record.cli:info", "summarize a recording"),
     "sim": ("services.sim.cli:main", "render the synthetic disaster site"),
     "models": ("services.vision.models:main", "install / verify the detector model"),
-    "eval": ("services.cli.main:evaluate", "accuracy: sarbot eval lidar|vision|fusion|scenarios"),
+    "eval": ("services.cli.main:evaluate", "accuracy: sarbot eval lidar|vision|fusion|scenarios|floor"),
     "query": ("services.center.cli:main", "query the control center (table or --json)"),
     "outbox": ("services.uplink.cli:main", "pending and delivered reports of the uplink"),
     "up": ("services.launcher.cli:main", "start every service of robot|server|all"),
@@ -36,6 +36,7 @@ EVALS: dict[str, str] = {
     "vision": "services.vision.evaluate:main",
     "fusion": "services.fusion.evaluate:main",
     "scenarios": "services.fusion.scenarios:main",
+    "floor": "services.vision.floor_eval:main",
 }
 
 

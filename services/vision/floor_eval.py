@@ -31,11 +31,13 @@ def evaluate(scene_name: str, variant: str | None, stride: int) -> dict[str, Any
     from services.sim.scene import load_scene
 
     sim = Simulator(load_scene(scene_name, variant))
-    samples = []
+    samples: list[tuple[np.ndarray, FloorTruth]] = []
     ious = []
     for i in range(0, sim.n_frames, stride):
         frame = sim.frame(i)
         image = cv2.imdecode(np.frombuffer(frame.image.data, np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise RuntimeError(f"frame {i}: the simulator's JPEG does not decode")
         boxes = [o.image_box for o in frame.truth.obstacles if o.image_box is not None]
         samples.append((image, FloorTruth(accessible=frame.truth.floor_ahead_accessible,
                                           obstacles=boxes)))

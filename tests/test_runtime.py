@@ -225,3 +225,14 @@ def test_cli_services_echo_and_get(procs, router_port, session) -> None:
     res = subprocess.run([*cli, "get", keys.stats("r1", "relay"), *ep, "--json"],
                          capture_output=True, text=True, timeout=30, check=True)
     assert json.loads(res.stdout.splitlines()[0])["kind"] == "ServiceStats"
+
+    done.clear()
+    feeder = threading.Thread(target=feed, daemon=True)
+    feeder.start()
+    try:
+        res = subprocess.run([*cli, "hz", OUT_KEY, *ep, "--duration", "3", "--json"],
+                             capture_output=True, text=True, timeout=30, check=True)
+    finally:
+        done.set()
+    rate = json.loads(res.stdout)["keys"][OUT_KEY]
+    assert rate["messages"] >= 5 and rate["msg_per_s"] > 1 and rate["mb_per_s"] > 0

@@ -93,5 +93,20 @@ def test_shapes(size: tuple[float, float, float], height: float | None, label: s
     assert 0 < shape.confidence <= 1
 
 
+def test_what_hangs_overhead_and_vertical_edges_are_structure() -> None:
+    p = FusionParams()
+    ring = cluster(5, 0, size=(2.0, 0.4, 0.2), z0=1.9, height=2.4)  # a ceiling ring's returns
+    jamb = cluster(5, 0, size=(0.06, 0.04, 1.3))  # a door jamb seen edge-on
+    panel = cluster(5, 0, size=(0.6, 0.04, 0.3))  # a low panel stays an obstacle
+    assert classify(ring, p).label == "structure"
+    assert classify(jamb, p).label == "structure"
+    assert classify(panel, p).label == "obstacle"
+
+
+def test_a_knocked_over_locker_is_no_lying_person() -> None:
+    locker = cluster(5, 0, size=(1.8, 0.45, 0.4), height=0.5)
+    assert classify(locker, FusionParams()).label != "person_lying"
+
+
 def test_sparse_cluster_is_unknown() -> None:
     assert classify(cluster(5, 0, n=5), FusionParams()).label == "unknown"

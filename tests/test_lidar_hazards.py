@@ -67,7 +67,8 @@ def test_a_pit_seen_to_its_bottom_is_a_certain_hole() -> None:
     r = _run(Scene(floor_z=-0.5, holes=[(2.0, 5.0, -1.5, 1.5)], hole_depth=0.5))
     holes = [h for h in r.hazards if h.kind == "hole"]
     assert len(holes) == 1 and holes[0].severity == 1.0
-    assert "0.50 m" in holes[0].description
+    depth = float(holes[0].description.split("drops ")[1].split(" m")[0])
+    assert depth == pytest.approx(0.5, abs=0.02)  # the refined ground plane is a fit, ±1 cm
 
 
 def test_the_shadow_of_an_obstacle_is_no_hole() -> None:

@@ -59,11 +59,14 @@ class FusionParams(BaseModel):
     person_min_height: float = Field(default=0.9, gt=0, description="standing person, m")
     person_max_height: float = Field(default=2.1, gt=0, description="standing person, m")
     person_max_footprint: float = Field(default=1.2, gt=0, description="standing: longest side, m")
-    lying_max_height: float = Field(default=0.6, gt=0, description="lying person: top above floor, m")
+    lying_max_height: float = Field(
+        default=0.4, gt=0,
+        description="lying person: top above floor (on the back ~0.25, on the side ~0.45 in the margin), m",
+    )
     lying_min_length: float = Field(default=1.0, gt=0, description="lying person, m")
     lying_max_length: float = Field(default=2.3, gt=0, description="lying person, m")
     lying_max_width: float = Field(default=1.0, gt=0, description="lying person, m")
-    min_points: int = Field(default=15, ge=1, description="fewer points: too sparse to classify")
+    min_points: int = Field(default=10, ge=1, description="fewer points: too sparse to classify")
     victim_min_confidence: float = Field(
         default=0.5, ge=0, le=1, description="LiDAR-only clusters this person-like are possible victims"
     )
@@ -76,6 +79,14 @@ class FusionParams(BaseModel):
     )
     structure_min_height: float = Field(
         default=2.2, gt=0, description="clusters this tall are walls/structure, not obstacles, m"
+    )
+    overhead_min_bottom: float = Field(
+        default=0.8, gt=0,
+        description="clusters whose lowest point is this high above the ground hang overhead: structure, m",
+    )
+    edge_min_extent: float = Field(
+        default=0.5, gt=0,
+        description="clusters thin both ways and this tall are a vertical edge (jamb, wall end), m",
     )
     structure_min_length: float = Field(
         default=4.5, gt=0, description="clusters this long are walls/structure, not obstacles, m"

@@ -10,7 +10,10 @@ classify as ``unknown``.
 
 Walls reach the ceiling or run long: those are ``structure`` (taller than
 ``structure_min_height`` or longer than ``structure_min_length``), never an obstacle or a
-person; so are flat clusters (thinner than ``min_thickness``) that line up into a long wall
+person; so is what hangs overhead (nothing within ``overhead_min_bottom`` of the ground:
+a ceiling's ring of returns, a beam; low clearance is the hazard stage's business) and
+a vertical edge (thin both ways, ``edge_min_extent`` tall: a jamb, a wall's end); so
+are flat clusters (thinner than ``min_thickness``) that line up into a long wall
 (:func:`wall_pieces`). Any other flat cluster (a panel, a box seen face-on) is an obstacle,
 never a person.
 The person ranges come from :class:`FusionParams` (standing, lying); vehicle and cyclist
@@ -107,12 +110,17 @@ def classify_all(clusters: Sequence[Cluster], params: FusionParams,
     points = np.array([c.n_points for c in clusters], dtype=np.float64)
     support = np.minimum(1.0, points / (3.0 * params.min_points))
     flat = w < params.min_thickness
+    extent = np.array([c.obb_size[2] for c in clusters], dtype=np.float64)
+    bottom = h - extent
+    # a vertical line of returns, thin both ways: the edge of a wall, a jamb, a pipe
+    edge = (l < 2 * params.min_thickness) & flat & (extent >= params.edge_min_extent)
     wall = wall_pieces(clusters, flat, params.structure_min_length)
     out = []
     for i in range(len(clusters)):
         if points[i] < params.min_points:
             out.append(Shape("unknown", 0.0))
-        elif h[i] >= params.structure_min_height or l[i] >= params.structure_min_length or wall[i]:
+        elif (h[i] >= params.structure_min_height or l[i] >= params.structure_min_length or wall[i]
+              or bottom[i] >= params.overhead_min_bottom or edge[i]):
             out.append(Shape("structure", 1.0))
         elif flat[i] or scores[i, best[i]] < MIN_FIT:  # a panel or a box's face: not a person
             out.append(Shape("obstacle", float(support[i])))

@@ -87,3 +87,49 @@ def voxel_downsample(xyz: np.ndarray, size: float) -> Voxels:
     counts = np.bincount(inverse, minlength=n)
     means = np.stack([np.bincount(inverse, xyz[:, k], n) for k in range(3)], axis=1)
     return Voxels(means / counts[:, None], inverse, counts)
+
+
+def _rings(elevation_deg: np.ndarray, gap_deg: float) -> np.ndarray:
+    """Ring index of each return: elevations sorted, a new ring after each gap over ``gap_deg``
+    (a ring's returns share one elevation; binning by a fixed step would split or join rings
+    that sit near a bin's edge)."""
+    order = np.argsort(elevation_deg)
+    ring_sorted = np.cumsum(np.r_[0, np.diff(elevation_deg[order]) > gap_deg])
+    out = np.empty(len(order), dtype=np.int64)
+    out[order] = ring_sorted
+    return out
+
+
+def airborne_returns(
+    xyz: np.ndarray, intensity: np.ndarray, *, max_range: float, max_intensity: float,
+    ring_spacing_deg: float, range_jump: float,
+) -> np.ndarray:
+    """Mask of the returns that look like smoke or dust: near, faint and off every surface.
+
+    A particle in the air returns a weak echo (a surface's intensity is its reflectivity
+    times the cosine of incidence; a particle's a few per cent) from a random range along
+    its ray. Its ray's neighbours on the same ring go on to the surface behind, or stop at
+    other particles at other ranges, while the neighbours of a ray that met a surface meet
+    the same surface at nearly the same range, at any incidence. So a return within
+    ``max_range``, at most ``max_intensity`` bright, whose previous and next returns along
+    its ring (the rings recovered from the elevations, split at gaps of a quarter of
+    ``ring_spacing_deg``) both lie more than ``range_jump`` nearer or farther is airborne.
+    Works on unordered clouds.
+    """
+    out = np.zeros(len(xyz), dtype=bool)
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    near = np.flatnonzero(r <= max_range)
+    if len(near) < 3 or not (intensity[near] <= max_intensity).any():
+        return out
+    x, y, z = xyz[near, 0], xyz[near, 1], xyz[near, 2]
+    rng = np.sqrt(r[near] ** 2 + z**2)
+    ring = _rings(np.degrees(np.arctan2(z, r[near])), ring_spacing_deg / 4.0)
+    order = np.lexsort((np.arctan2(y, x), ring))
+    ring_s, rng_s = ring[order], rng[order]
+    same_prev = np.r_[False, ring_s[1:] == ring_s[:-1]]
+    same_next = np.r_[ring_s[1:] == ring_s[:-1], False]
+    jump_prev = ~same_prev | (np.abs(rng_s - np.r_[np.inf, rng_s[:-1]]) > range_jump)
+    jump_next = ~same_next | (np.abs(rng_s - np.r_[rng_s[1:], np.inf]) > range_jump)
+    faint = intensity[near][order] <= max_intensity
+    out[near[order[faint & jump_prev & jump_next]]] = True
+    return out

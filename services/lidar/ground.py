@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+REFINE_SAMPLE = 2000  # points the ground's refit uses at most
+
 
 @dataclass(frozen=True)
 class PlaneFit:
@@ -132,10 +134,34 @@ def find_ground(
     """
     low = xyz[envelope(xyz, cell, lowest=True)]
     need = max(min_inliers, int(math.ceil(min_fraction * len(low))))
-    return fit_plane(
+    fit = fit_plane(
         low[low[:, 2] < 0], below=True, threshold=threshold, iterations=iterations,
         max_tilt_deg=max_tilt_deg, min_inliers=need, max_offset=max_depth, seed=seed,
     )
+    return None if fit is None else _refine(xyz, fit, threshold, iterations, max_tilt_deg, seed)
+
+
+def _refine(xyz: np.ndarray, fit: PlaneFit, threshold: float, iterations: int,
+            max_tilt_deg: float, seed: int) -> PlaneFit:
+    """The plane fit again by RANSAC on every point near the envelope's plane, scored by
+    points within half the threshold.
+
+    Where the floor is seen only near the sensor (a low-mounted 16-ring LiDAR sees it up
+    to about 10 m) the far cells' lowest points are the feet of walls and objects, a few
+    centimetres up; one cell, one vote, they tilted a flat floor by 1.2° on the synthetic
+    site, enough to lose a person lying on it below ``obstacle_min_height``. Counting
+    every point lets the densely seen floor outvote them. Kept only when it still meets the
+    tilt constraint and stays within the threshold of the envelope's plane at the sensor.
+    """
+    near = xyz[np.abs(fit.height(xyz)) < threshold]
+    if len(near) > REFINE_SAMPLE:  # a random sample fits a plane as well, at a fixed cost
+        near = near[np.random.default_rng(seed).choice(len(near), REFINE_SAMPLE, replace=False)]
+    again = fit_plane(near, below=True, threshold=threshold / 2, iterations=max(1, iterations // 3),
+                      max_tilt_deg=max_tilt_deg, min_inliers=min(fit.inliers, len(near)),
+                      seed=seed + 2)
+    if again is None or abs(again.d - fit.d) > threshold:
+        return fit
+    return again
 
 
 def _largest_patch(xy: np.ndarray, cell: float) -> np.ndarray:

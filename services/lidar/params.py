@@ -37,7 +37,7 @@ class LidarParams(BaseModel):
     plane_max_tilt_deg: float = Field(
         default=15.0, ge=0, le=60, description="normal constraint: ground/ceiling tilt from z"
     )
-    plane_min_inliers: int = Field(default=30, ge=3, description="cells a plane needs")
+    plane_min_inliers: int = Field(default=20, ge=3, description="cells a plane needs")
     plane_min_fraction: float = Field(
         default=0.1, ge=0, le=1, description="share of the occupied cells the ground needs"
     )
@@ -47,7 +47,7 @@ class LidarParams(BaseModel):
     )
 
     # --- clusters --------------------------------------------------------------------
-    obstacle_min_height: float = Field(default=0.2, ge=0, description="above ground, m")
+    obstacle_min_height: float = Field(default=0.1, ge=0, description="above ground, m")
     obstacle_max_height: float = Field(default=3.0, gt=0, description="above ground, m")
     ground_max_rise: float = Field(
         default=0.5, ge=0, description="level surfaces up to this high count as ground, m"
@@ -72,6 +72,36 @@ class LidarParams(BaseModel):
     group_min_share: float = Field(
         default=0.2, gt=0, le=0.5, description="each piece of a split holds this share"
     )
+    dust_filter: bool = Field(
+        default=True, description="drop faint lone returns near the sensor (smoke, dust)"
+    )
+    dust_max_range: float = Field(default=5.0, gt=0, description="airborne returns are this near, m")
+    dust_max_intensity: float = Field(
+        default=0.1, ge=0, description="airborne returns are at most this bright (0..1)"
+    )
+    dust_range_jump: float = Field(
+        default=0.15, gt=0,
+        description="a return this far in range from both ring neighbours is off a surface, m",
+    )
+    wall_removal: bool = Field(
+        default=True, description="take wall points out before clustering (structure.py)"
+    )
+    wall_cell: float = Field(default=0.15, gt=0, description="bird's-eye cell of wall columns, m")
+    wall_high: float = Field(
+        default=2.2, gt=0, description="a column reaching this high above ground rises past view, m"
+    )
+    wall_min_drop: float = Field(
+        default=0.5, gt=0, description="a wall's column reaches down at least this far, m"
+    )
+    wall_beyond: float = Field(
+        default=0.5, gt=0, description="returns this far behind, under it: it hangs, no wall, m"
+    )
+    wall_band: float = Field(default=0.12, gt=0, description="half thickness of a wall's face, m")
+    wall_min_length: float = Field(default=1.5, gt=0, description="shortest wall run, m")
+    wall_max_gap: float = Field(default=1.0, gt=0, description="a gap this long ends a run, m")
+    wall_min_points: int = Field(default=15, ge=2, description="bird's-eye cells a wall run holds")
+    wall_max_count: int = Field(default=16, ge=1, description="walls looked for per scan")
+    wall_iterations: int = Field(default=100, ge=1, le=10_000, description="RANSAC per wall")
     cluster_min_points: int = Field(default=10, ge=1, description="filter: fewer points dropped")
     cluster_max_points: int = Field(default=50_000, ge=1, description="filter: more dropped")
     cluster_max_length: float = Field(default=12.0, gt=0, description="filter: longer dropped")

@@ -25,11 +25,18 @@ import numpy as np
 from common.messages import Cluster, Clusters, Hazard, Header, Plane, TraversabilityGrid
 from services.lidar import hazards as hz
 from services.lidar.boxes import describe_all
-from services.lidar.cloud import crop, subsample, voxel_downsample, xyz_view
+from services.lidar.cloud import (
+    airborne_returns,
+    crop,
+    subsample,
+    voxel_downsample,
+    xyz_view,
+)
 from services.lidar.cluster import cluster_points
 from services.lidar.ground import PlaneFit, find_ceiling, find_ground
 from services.lidar.params import LidarParams
 from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, traversability
+from services.lidar.structure import column_means, fit_walls, near_walls, tall_points
 
 
 @dataclass
@@ -87,6 +94,7 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         picked = subsample(len(keep), p.max_points, p.seed)
         if picked is not None:
             keep = keep[picked]
+        keep = keep[~_airborne(np.asarray(points), keep, p)]
         raw = xyz[keep].astype(np.float64)
         vox = voxel_downsample(raw, p.voxel_size)
     if len(raw) < 3:
@@ -117,6 +125,8 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         obstacle = ~ground_like & (heights < p.obstacle_max_height)
         if ceiling is not None:
             obstacle &= ceiling.height(pts) < -p.plane_threshold
+        if p.wall_removal:
+            obstacle &= ~_walls(pts, heights, obstacle, ceiling, p)
         idx = np.flatnonzero(obstacle)
         labels = np.full(len(pts), -1, dtype=np.intp)
         labels[idx] = cluster_points(
@@ -138,6 +148,33 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         found = hz.detect(pts, heights, labels, classes, ground, ceiling, p)
     return LidarResult(clusters, ground, ceiling, found, True, grid, spec, n_input, n_roi,
                        len(raw), "", timer.ms)
+
+
+def _airborne(points: np.ndarray, keep: np.ndarray, p: LidarParams) -> np.ndarray:
+    """Which of the kept points are smoke or dust returns (``cloud.airborne_returns``); none
+    without an intensity column or with ``dust_filter`` off."""
+    if not p.dust_filter or points.shape[1] < 4 or len(keep) == 0:
+        return np.zeros(len(keep), dtype=bool)
+    return airborne_returns(points[keep, :3].astype(np.float64),
+                            np.nan_to_num(points[keep, 3].astype(np.float64), nan=1.0),
+                            max_range=p.dust_max_range, max_intensity=p.dust_max_intensity,
+                            ring_spacing_deg=p.vertical_resolution_deg,
+                            range_jump=p.dust_range_jump)
+
+
+def _walls(pts: np.ndarray, heights: np.ndarray, obstacle: np.ndarray,
+           ceiling: PlaneFit | None, p: LidarParams) -> np.ndarray:
+    """Mask of the obstacle points on walls (structure.py)."""
+    solid = (heights >= p.obstacle_min_height) & (heights < p.obstacle_max_height)
+    tall = tall_points(pts, heights, obstacle, solid,
+                       None if ceiling is None else ceiling.height(pts),
+                       all_xyz=pts, cell=p.wall_cell, high=p.wall_high,
+                       min_drop=p.wall_min_drop, beyond=p.wall_beyond,
+                       resolution_deg=p.vertical_resolution_deg)
+    walls = fit_walls(column_means(pts[tall, :2], p.wall_cell), band=p.wall_band,
+                      min_length=p.wall_min_length, max_gap=p.wall_max_gap, min_points=p.wall_min_points,
+                      max_walls=p.wall_max_count, iterations=p.wall_iterations, seed=p.seed)
+    return obstacle & near_walls(pts[:, :2], walls, p.wall_band)
 
 
 def _plane(fit: PlaneFit | None) -> Plane | None:

@@ -1,0 +1,221 @@
+"""Walls out before clustering: long vertical surfaces that rise past what the LiDAR sees.
+
+Indoors one DBSCAN radius cannot both keep a sparse object in one piece and keep it apart
+from the wall it stands beside (a chair 0.25 m from a corridor wall joins it at 0.8 m),
+and a wall cut by the rings into pieces gives object-sized fragments. So the wall points
+are taken out first.
+
+A wall is told from an object by two things the LiDAR shows of it:
+
+- **it rises past the view.** Its column of returns reaches the top of the LiDAR's
+  vertical field of view at that range (the highest ring: the top ``vertical_resolution``
+  band of elevations in the scan, where that ring returns in most directions), the
+  ceiling, or ``high`` above the ground, and reaches
+  down from there by ``min_drop`` (less near the sensor, where the rings see only a short
+  piece: half the field of view's extent at that range), and it stands: no return in its
+  direction lies more than ``beyond`` farther and lower than its lowest point (the view
+  passes under a slab hanging from the ceiling, never under a wall, even one whose foot
+  an object hides). Cars, people lying and furniture end
+  below the top ring; a standing person close by does not, hence:
+- **it runs long and straight.** Those tall points are fitted with lines (RANSAC, then a
+  least-squares refinement); a run of inliers at least ``min_length`` long without a gap of
+  ``max_gap`` is a wall. A standing person is at most about 0.6 m wide.
+
+Every obstacle point within ``band`` of a wall's run, at any height, is structure: the
+wall's foot and the part of it seen under an overhang go with it. What stands beside the
+wall keeps all its points farther than ``band`` from the wall's face.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SCORE_SAMPLE = 1500  # points a RANSAC hypothesis is scored on
+AZIMUTH_SECTOR_DEG = 2.0  # directions, for the top ring's coverage
+TOP_COVERAGE = 0.5  # share of the directions the top ring must return in
+
+
+@dataclass(frozen=True)
+class Wall:
+    """A wall's run in the bird's-eye view (sensor frame): from ``a`` to ``b``."""
+
+    a: np.ndarray
+    b: np.ndarray
+    points: int
+
+
+def _fov(xyz: np.ndarray, resolution: float) -> tuple[float | None, float, float]:
+    """(top, bottom, band) of the scan's elevations in radians; band = one ring spacing.
+
+    The top is the highest ring only where that ring returns in most directions
+    (``TOP_COVERAGE`` of the azimuths that return at all): under an open sky the highest
+    returns are just the tallest object's, and it would seem to rise past the view. Then
+    ``top`` is None.
+    """
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    elev = np.arctan2(xyz[:, 2], np.maximum(r, 1e-6))
+    band = float(np.radians(resolution))
+    top, bottom = float(np.quantile(elev, 0.999)), float(np.quantile(elev, 0.001))
+    sector = np.floor(np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) / AZIMUTH_SECTOR_DEG)
+    sector = (sector - sector.min()).astype(np.int64)
+    any_return = np.bincount(sector) > 0
+    top_return = np.bincount(sector[elev >= top - band], minlength=len(any_return)) > 0
+    covered = top_return.sum() / max(1, any_return.sum())
+    return (top if covered >= TOP_COVERAGE else None), bottom, band
+
+
+def seen_beyond(xyz: np.ndarray, azimuth: np.ndarray, elevation: np.ndarray,
+                distance: np.ndarray, sector_deg: float = 1.0) -> np.ndarray:
+    """For each query (``azimuth``, ``elevation``, ``distance``): does some return of
+    ``xyz`` in the same azimuth sector, below that elevation, lie farther than ``distance``?
+
+    One sort of the returns by (sector, elevation) and a running maximum of their range per
+    sector answer all queries by binary search."""
+    out = np.zeros(len(azimuth), dtype=bool)
+    if len(azimuth) == 0:
+        return out
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    far = r > distance.min()  # nearer returns can answer no query
+    xyz, r = xyz[far], r[far]
+    el = np.arctan2(xyz[:, 2], np.maximum(r, 1e-6))
+    sector = np.floor(np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) / sector_deg)
+    key = sector * 10.0 + el  # elevations lie within ±π/2: sectors never mix
+    order = np.argsort(key)
+    key_s = key[order]
+    best = np.maximum.accumulate(r[order] + sector[order] * 1e4) - sector[order] * 1e4
+    q_sector = np.floor(np.degrees(azimuth) / sector_deg)
+    pos = np.searchsorted(key_s, q_sector * 10.0 + elevation) - 1
+    ok = pos >= 0
+    same = np.zeros(len(azimuth), dtype=bool)
+    same[ok] = np.floor(key_s[pos[ok]] / 10.0 + 0.5) == q_sector[ok]
+    out[same] = best[pos[same]] > distance[same]
+    return out
+
+
+def tall_points(xyz: np.ndarray, heights: np.ndarray, candidates: np.ndarray, solid: np.ndarray,
+                ceiling_heights: np.ndarray | None, *, all_xyz: np.ndarray, cell: float,
+                high: float, min_drop: float, beyond: float,
+                resolution_deg: float) -> np.ndarray:
+    """Mask of the candidate points in bird's-eye cells whose column rises past the view.
+
+    The columns are of the candidates and the ``solid`` points (off the floor: a wall's
+    foot, where local normals call it level ground, still shows where it stands)."""
+    out = np.zeros(len(xyz), dtype=bool)
+    idx = np.flatnonzero(candidates | solid)
+    if not candidates.any() or len(all_xyz) == 0:
+        return out
+    top, bottom, band = _fov(all_xyz, resolution_deg)
+    p = xyz[idx]
+    r = np.hypot(p[:, 0], p[:, 1])
+    elev = np.arctan2(p[:, 2], np.maximum(r, 1e-6))
+    reach = heights[idx] >= high
+    if top is not None:
+        reach |= elev >= top - band
+    if ceiling_heights is not None:
+        reach |= ceiling_heights[idx] >= -0.3
+    inv = _cells(p[:, :2], cell)[0]
+    n = int(inv.max()) + 1
+    z_top = np.full(n, -np.inf)
+    np.maximum.at(z_top, inv[reach], p[reach, 2])
+    z_low = np.full(n, np.inf)
+    np.minimum.at(z_low, inv, p[:, 2])
+    r_cell = np.zeros(n)
+    np.maximum.at(r_cell, inv, r)
+    view = np.inf if top is None else 0.5 * r_cell * (np.tan(top) - np.tan(bottom))
+    need = np.minimum(min_drop, view)
+    # the view passes under what hangs: returns beyond it, lower than its lowest point
+    low = np.full(n, np.inf)
+    np.minimum.at(low, inv, elev)
+    az = np.zeros(n)
+    az[inv] = np.arctan2(p[:, 1], p[:, 0])
+    tall = np.isfinite(z_top) & (z_top - z_low >= need)
+    tall[tall] = ~seen_beyond(all_xyz, az[tall], low[tall], r_cell[tall] + beyond)
+    out[idx[tall[inv]]] = True
+    return out & candidates
+
+
+def _cells(xy: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
+    """(key per point, 0…K-1; K × 2 mean of each ``cell``-metre bird's-eye cell)."""
+    keys = np.floor(xy / cell).astype(np.int64)
+    keys -= keys.min(axis=0)
+    _, inv = np.unique(keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1], return_inverse=True)
+    n = int(inv.max()) + 1
+    count = np.bincount(inv, minlength=n)
+    means = np.stack([np.bincount(inv, xy[:, k], n) for k in range(2)], axis=1) / count[:, None]
+    return inv, means
+
+
+def column_means(xy: np.ndarray, cell: float) -> np.ndarray:
+    """One bird's-eye point per occupied ``cell`` (the mean of its points): a wall's column of
+    returns counts once, so the line fit costs cells, not returns."""
+    if len(xy) == 0:
+        return np.zeros((0, 2))
+    return _cells(xy, cell)[1]
+
+
+def _runs(t: np.ndarray, max_gap: float, min_length: float) -> list[tuple[float, float]]:
+    """Runs of sorted positions ``t`` without a gap over ``max_gap``, at least ``min_length``."""
+    if len(t) == 0:
+        return []
+    t = np.sort(t)
+    cut = np.flatnonzero(np.diff(t) > max_gap)
+    starts = np.r_[0, cut + 1]
+    ends = np.r_[cut, len(t) - 1]
+    return [(float(t[s]), float(t[e])) for s, e in zip(starts, ends, strict=True)
+            if t[e] - t[s] >= min_length]
+
+
+def fit_walls(xy: np.ndarray, *, band: float, min_length: float, max_gap: float,
+              min_points: int, max_walls: int, iterations: int, seed: int) -> list[Wall]:
+    """Straight runs in the tall points ``xy`` (sequential RANSAC lines)."""
+    rng = np.random.default_rng(seed)
+    pool = np.ones(len(xy), dtype=bool)
+    walls: list[Wall] = []
+    for _ in range(max_walls * 2):
+        left = np.flatnonzero(pool)
+        if len(left) < min_points or len(walls) >= max_walls:
+            break
+        pts = xy[left]
+        pairs = rng.integers(0, len(pts), size=(iterations, 2))
+        d = pts[pairs[:, 1]] - pts[pairs[:, 0]]
+        length = np.hypot(d[:, 0], d[:, 1])
+        ok = length > band
+        if not ok.any():
+            break
+        normal = np.stack([-d[ok, 1], d[ok, 0]], axis=1) / length[ok, None]
+        offset = np.einsum("ij,ij->i", normal, pts[pairs[ok, 0]])
+        # hypotheses are scored on a random sample of at most SCORE_SAMPLE points
+        sample = pts if len(pts) <= SCORE_SAMPLE else pts[rng.choice(len(pts), SCORE_SAMPLE,
+                                                                      replace=False)]
+        best = int(np.argmax((np.abs(sample @ normal.T - offset) <= band).sum(axis=0)))
+        inl = np.abs(pts @ normal[best] - offset[best]) <= band
+        if inl.sum() < min_points:
+            break
+        # least-squares refinement of the line on its inliers, then inliers again
+        centre = pts[inl].mean(axis=0)
+        direction = np.linalg.svd(pts[inl] - centre, full_matrices=False)[2][0]
+        normal1 = np.array([-direction[1], direction[0]])
+        inl = np.abs((pts - centre) @ normal1) <= band
+        t = (pts[inl] - centre) @ direction
+        for lo, hi in _runs(t, max_gap, min_length):
+            count = int(((t >= lo) & (t <= hi)).sum())
+            if count >= min_points:
+                walls.append(Wall(centre + lo * direction, centre + hi * direction, count))
+        pool[left[inl]] = False
+    return walls
+
+
+def near_walls(xy: np.ndarray, walls: list[Wall], band: float) -> np.ndarray:
+    """Mask of the points within ``band`` of some wall's run."""
+    out = np.zeros(len(xy), dtype=bool)
+    for w in walls:
+        d = w.b - w.a
+        length = float(np.hypot(*d))
+        u = d / length
+        rel = xy - w.a
+        t = rel @ u
+        off = np.abs(rel @ np.array([-u[1], u[0]]))
+        out |= (off <= band) & (t >= -band) & (t <= length + band)
+    return out

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import os
 import random
@@ -125,17 +126,28 @@ def quantiles(ms: list[float]) -> dict[str, float]:
 
 
 def bench_queries(s: zenoh.Session, db: Path, n: int) -> dict[str, Any]:
+    """Query latency through zenoh, selectors interleaved (one of each per round, after a
+    warm-up round) so a passing hiccup of this shared machine is not all charged to one key."""
     out: dict[str, Any] = {}
-    store = Store(db)
-    for sel in SELECTORS:
-        ms, local = [], []
-        key, _, params = sel.partition("?")
-        for _ in range(n):
+    ms: dict[str, list[float]] = {sel: [] for sel in SELECTORS}
+    sizes: dict[str, int] = {}
+    # This process holds every prefilled report: keep its own cyclic GC passes out of the
+    # latencies it measures (a client asking the center holds nothing of the sort).
+    gc.collect()
+    gc.freeze()
+    for rnd in range(n + 1):
+        for sel in SELECTORS:
             t0 = time.perf_counter()
             (reply,) = get(s, f"sar/center/{sel}", timeout=5)
-            ms.append((time.perf_counter() - t0) * 1e3)
             if reply.key is None:
                 raise RuntimeError(f"{sel}: {reply.error}")
+            if rnd:
+                ms[sel].append((time.perf_counter() - t0) * 1e3)
+            sizes[sel] = len(reply.payload)
+    store = Store(db)
+    for sel in SELECTORS:
+        local = []
+        key, _, params = sel.partition("?")
         raw = dict(p.split("=", 1) for p in params.split(";") if p)
         name = key.split("/")[0]
         for _ in range(n):
@@ -154,8 +166,8 @@ def bench_queries(s: zenoh.Session, db: Path, n: int) -> dict[str, Any]:
             else:
                 store.robot(key.split("/")[1])
             local.append((time.perf_counter() - t0) * 1e3)
-        out[sel] = {**quantiles(ms), "store_p99_ms": quantiles(local)["p99_ms"],
-                    "reply_bytes": len(reply.payload)}
+        out[sel] = {**quantiles(ms[sel]), "store_p99_ms": quantiles(local)["p99_ms"],
+                    "reply_bytes": sizes[sel]}
     store.close()
     return out
 

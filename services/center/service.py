@@ -14,6 +14,7 @@ on the queryable's own key, so a wildcard query (``sar/center/*``) tells the rep
 
 from __future__ import annotations
 
+import gc
 import json
 import sqlite3
 import threading
@@ -372,6 +373,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with Node("center", settings, scope="center") as node:
             center = Center(node, store, settings)
+            # Everything alive now (modules, settings, the store) lives as long as the process:
+            # keep it out of the cyclic collector's full passes, which showed as query-latency
+            # spikes of tens of milliseconds.
+            gc.freeze()
             node.log.info("center_ready", db=str(settings.db_path), synchronous=settings.synchronous,
                           reports=store.stats()["reports"])
             try:

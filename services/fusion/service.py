@@ -17,6 +17,7 @@ from pydantic import Field
 from common import keys
 from common.config import NodeSettings
 from common.messages import (
+    REPORT_KINDS,
     Calibration,
     Clusters,
     CompressedImage,
@@ -32,6 +33,9 @@ from common.node import Node, Publisher
 from services.fusion.core import FrameResult, Fusion
 from services.fusion.params import FusionParams
 from services.fusion.sync import FrameSync, Pair
+
+#: Reports each publisher keeps for late subscribers.
+REPORT_HISTORY = 1000
 
 
 class FusionSettings(NodeSettings, FusionParams):  # type: ignore[misc]  # both configs merge
@@ -72,8 +76,11 @@ class Outputs:
         self.fusion = fusion
         self.objects: Publisher[FusedObjects] = node.publisher(keys.fused_objects(robot), FusedObjects)
         self.openings: Publisher[Openings] = node.publisher(keys.openings(robot), Openings)
-        self.reports = {kind: node.publisher(keys.report(robot, kind), Report, qos="events")
-                        for kind in ("victim", "obstacle", "inaccessible", "opening", "hazard")}
+        # Reports are cached (REPORT_HISTORY per kind) so an uplink that (re)starts while fusion
+        # runs still receives what it missed; its outbox takes over from there.
+        self.reports = {kind: node.publisher(keys.report(robot, kind), Report, qos="events",
+                                             history=REPORT_HISTORY)
+                        for kind in REPORT_KINDS}
         self._counted: dict[str, int] = {}
 
     def emit(self, results: Iterable[FrameResult]) -> None:

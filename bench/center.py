@@ -258,6 +258,11 @@ def main() -> int:
             with s:
                 with process(center, tmp / "center.log", "center_ready"):
                     queries = bench_queries(s, db, args.queries)
+                    # the center's own time per query (queue to reply), to tell its work from transport
+                    (st,) = get(s, "sar/center/stats", timeout=5)
+                    served = json.loads(st.payload)["center"]
+                    center_side = {k[6:-3]: v["p99"] for k, v in served.items()
+                                   if k.startswith("query_") and k.endswith("_ms")}
                     ingest = statistics.median(
                         bench_ingest(s, args.ingest, args.in_flight, f"group{i}")
                         for i in range(args.rounds))
@@ -273,6 +278,8 @@ def main() -> int:
         "ingest_per_s": round(ingest),
         "query_p99_ms": max(v["p99_ms"] for v in queries.values()),
         "query_p99_ms_plain_keys": max(v["p99_ms"] for v in keyed.values()),
+        "query_p99_ms_median_selector": statistics.median(v["p99_ms"] for v in queries.values()),
+        "center_side_p99_ms": center_side,
         "baseline_ingest_per_s_commit_per_report": round(baseline),
         "uplink_end_to_end_per_s": round(uplink),
         "in_flight": args.in_flight,

@@ -186,7 +186,7 @@ def bench_ingest(s: zenoh.Session, n: int, in_flight: int, tag: str) -> float:
                 payload = next(it, None)
             if payload is None:
                 return
-            (r,) = get(s, keys.center_ingest(), IngestAck, payload, timeout=10)
+            (r,) = get(s, keys.center_ingest("r0"), IngestAck, payload, timeout=10)
             if not isinstance(r.value, IngestAck) or r.value.duplicate:
                 failures.append(r.error or "not an ack")
 

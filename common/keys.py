@@ -133,8 +133,10 @@ def center(name: str, *rest: str) -> str:
     return "/".join([ROOT, CENTER, name, *parts])
 
 
-def center_ingest() -> str:
-    return f"{ROOT}/{CENTER}/ingest"
+def center_ingest(robot: str = "*") -> str:
+    """Where a robot's uplink delivers its reports: one key per robot, so the server's access
+    control lets a robot deliver only as itself (``*``: the center's queryable)."""
+    return f"{ROOT}/{CENTER}/ingest/{_chunk(robot, 'robot id')}"
 
 
 def center_alive(service: str = "center") -> str:
@@ -184,8 +186,8 @@ KEY_TABLE: tuple[tuple[str, str, str, str], ...] = (
      "victim, obstacle, inaccessible, opening or hazard report"),
     ("sar/{robot}/alive/{service}", "liveliness token", "every service", "present while the service runs"),
     ("sar/{robot}/stats/{service}", "ServiceStats", "every service (queryable)", "counters and timings"),
-    ("sar/center/ingest", "Report → IngestAck", "center (queryable)",
-     "uplink delivers a report; the reply comes after the commit"),
+    ("sar/center/ingest/{robot}", "Report → IngestAck", "center (queryable)",
+     "a robot's uplink delivers a report; the reply comes after the commit"),
     ("sar/center/alive/{service}", "liveliness token", "center services", "present while they run"),
     ("sar/center/service/{service}/stats", "ServiceStats", "center services (queryable)",
      "counters and timings"),

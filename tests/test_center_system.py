@@ -145,8 +145,8 @@ def server(procs: Callable[..., Proc], tmp_path: Path) -> Iterator[tuple[int, Pa
         yield port, db, s
 
 
-def ingest(s: zenoh.Session, payload: bytes | None) -> list[GetReply]:
-    return get(s, keys.center_ingest(), IngestAck, payload, timeout=5)
+def ingest(s: zenoh.Session, payload: bytes | None, robot: str = "r1") -> list[GetReply]:
+    return get(s, keys.center_ingest(robot), IngestAck, payload, timeout=5)
 
 
 def error_of(replies: list[GetReply]) -> str:
@@ -165,6 +165,7 @@ def test_ingest_acks_after_commit_and_refuses_corrupt_payloads(server: Any) -> N
     forged = msgpack.packb(["sb", "Report", 1, body], use_bin_type=True)
     assert "invalid field confidence" in error_of(ingest(s, forged))
     assert "needs an encoded Report" in error_of(ingest(s, None))
+    assert "delivered on 'r2'" in error_of(ingest(s, encode(good), robot="r2"))
     assert stored_ids(db) == set(), "nothing refused reaches the store"
 
     (ack,) = ingest(s, encode(good))
@@ -191,7 +192,7 @@ def test_query_keys_answer_json_msgpack_and_errors(server: Any, capsys: pytest.C
     ]):
         r = Report(header=Header(stamp=time.time(), robot_id="r2"), report_id=f"r2-kinds-{i:04d}",
                    kind=kind, position_site=(10.0 * i, 1.0, 0.0), **extra)  # type: ignore[arg-type]
-        assert ingest(s, encode(r))[0].value is not None
+        assert ingest(s, encode(r), robot="r2")[0].value is not None
     for name in ("victims", "obstacles", "openings", "areas", "hazards"):
         body = reply_json(s, f"sar/center/{name}?robot=r2;since=600")
         assert body["count"] == 1 and body["key"] == f"sar/center/{name}", name

@@ -252,13 +252,13 @@ def test_robot_cannot_receive_other_robots_data(link: Link) -> None:
     with center(link) as at_center, robot(link) as at_robot:
         got, _sub = collect(at_robot, "sar/r2/**")
         got_any, _sub_any = collect(at_robot, "sar/**/from-center")
-        at_center.declare_queryable("sar/center/probe", lambda q: q.reply("sar/center/probe", b"pong"))
-        wait_for(lambda: answers(at_robot, "sar/center/probe") == [b"pong"], 10, "the probe")
+        at_center.declare_queryable("sar/center/stats", lambda q: q.reply("sar/center/stats", b"pong"))
+        wait_for(lambda: answers(at_robot, "sar/center/stats") == [b"pong"], 10, "the probe")
         for _ in range(20):
             at_center.put("sar/r2/report/victim", b"secret")
             at_center.put("sar/r1/cmd/from-center", b"anything")
         # The reply travels the same server → robot link after the puts.
-        assert answers(at_robot, "sar/center/probe", timeout=5) == [b"pong"]
+        assert answers(at_robot, "sar/center/stats", timeout=5) == [b"pong"]
         time.sleep(0.2)
         assert got == [] and got_any == [], "the server must put nothing to a robot"
 
@@ -287,10 +287,15 @@ def test_liveliness_tokens_only_under_the_robots_own_keys(link: Link) -> None:
 
 def test_robot_may_query_the_center_and_nothing_else(link: Link) -> None:
     with center(link) as at_center, robot(link) as at_robot:
-        at_center.declare_queryable("sar/center/probe", lambda q: q.reply("sar/center/probe", b"pong"))
+        at_center.declare_queryable("sar/center/stats", lambda q: q.reply("sar/center/stats", b"pong"))
         at_center.declare_queryable("sar/r2/stats/x", lambda q: q.reply("sar/r2/stats/x", b"r2's"))
-        wait_for(lambda: answers(at_robot, "sar/center/probe") == [b"pong"], 10, "the center's reply")
+        wait_for(lambda: answers(at_robot, "sar/center/stats") == [b"pong"], 10, "the center's reply")
         assert answers(at_robot, "sar/r2/stats/x") == []
+        # r1 delivers only on its own ingest key: r2's is refused by the server's router
+        at_center.declare_queryable(keys.center_ingest("*"),
+                                    lambda q: q.reply(str(q.key_expr), b"stored"))
+        wait_for(lambda: answers(at_robot, keys.center_ingest("r1")) == [b"stored"], 10, "r1's ingest")
+        assert answers(at_robot, keys.center_ingest("r2")) == []
         # The robot's own router answers sar/r1/stats/router locally; the server nothing.
         from_server = {b"pong", b"r2's"} & set(answers(at_robot, "sar/**"))
         assert not from_server, "a wildcard query is not a query of the center"

@@ -147,7 +147,7 @@ class Center:
         self._due: dict[str, float] = {}
         self._live_lock = threading.Lock()
         session = node.session
-        self._declared = [session.declare_queryable(keys.center_ingest(), self._ingest_q.push)]
+        self._declared = [session.declare_queryable(keys.center_ingest("*"), self._ingest_q.push)]
         for name in keys.CENTER_QUERIES:
             self._declared.append(session.declare_queryable(
                 keys.center(name), self._enqueue(name), complete=True))
@@ -215,7 +215,7 @@ class Center:
                     header=Header(stamp=time.time(), frame_id="center",
                                   robot_id=report.header.robot_id),
                     report_id=report.report_id, stored=True, duplicate=res.duplicate)
-                q.reply(keys.center_ingest(), encode(ack), encoding=ACK_ENCODING)
+                q.reply(str(q.key_expr), encode(ack), encoding=ACK_ENCODING)
                 self.metrics.count("duplicates" if res.duplicate else "stored")
             q.drop()
 
@@ -227,21 +227,42 @@ class Center:
             return f"{type(exc).__name__}: {exc}"
 
     def _decode(self, q: zenoh.Query) -> Report | None:
-        """The query's Report, or None after an error reply (or for a wildcard probe)."""
-        if q.payload is None:
-            if str(q.key_expr) == keys.center_ingest():
-                self.metrics.count("rejected")
-                _error(q, "ingest needs an encoded Report as the query payload")
-            return None  # a wildcard query such as sar/center/** is not a delivery
+        """The query's Report, or None after an error reply (or for a wildcard probe).
+
+        A report is accepted only on its own robot's key, ``sar/center/ingest/<robot>``: the
+        server's access control lets each robot query only its own, so no robot can
+        deliver reports in another's name.
+        """
+        key = str(q.key_expr)
         try:
-            return decode(q.payload.to_bytes(), Report)
-        except DecodeError as exc:
-            self.metrics.count("rejected")
-            log_now, suppressed = self._burst.should_log()
-            if log_now:
-                self.node.log.warning("ingest_rejected", reason=exc.reason, suppressed=suppressed)
-            _error(q, f"report refused: {exc.reason}")
+            robot = keys.parse(key).parts.get("robot")
+        except keys.InvalidKey:
+            robot = None
+        if q.payload is None:
+            if robot is not None:
+                self._reject(q, "ingest needs an encoded Report as the query payload")
+            return None  # a wildcard query such as sar/center/** is not a delivery
+        if robot is None:
+            self._reject(q, f"deliver reports on sar/center/ingest/<robot>, not {key}")
             return None
+        try:
+            report = decode(q.payload.to_bytes(), Report)
+        except DecodeError as exc:
+            self._reject(q, f"report refused: {exc.reason}")
+            return None
+        if report.header.robot_id != robot:
+            self._reject(q, f"report refused: robot {report.header.robot_id!r} delivered on "
+                            f"{robot!r}'s ingest key")
+            return None
+        return report
+
+    def _reject(self, q: zenoh.Query, reason: str) -> None:
+        self.metrics.count("rejected")
+        log_now, suppressed = self._burst.should_log()
+        if log_now:
+            self.node.log.warning("ingest_rejected", key=str(q.key_expr), reason=reason,
+                                  suppressed=suppressed)
+        _error(q, reason)
 
     # --- liveliness -------------------------------------------------------------------
 

@@ -180,8 +180,9 @@ def _dictionary(logins: dict[str, str]) -> str:
 
 def server_acl(robots: list[str]) -> dict[str, Any]:
     """The server router's ``access_control``: default deny; a robot may publish, declare
-    liveliness tokens and answer queries only under ``sar/<robot>/**`` and query only
-    ``sar/center/**``; the center's services may do everything.
+    liveliness tokens and answer queries only under ``sar/<robot>/**``, and query only the
+    center's query keys and its own ``sar/center/ingest/<robot>``; the center's services may
+    do everything.
 
     Each rule was found necessary by removing it (docs/deploy.md, "Access control"): without
     the egress ``declare_subscriber`` the robot's router never learns that the server wants
@@ -189,11 +190,14 @@ def server_acl(robots: list[str]) -> dict[str, Any]:
     misses the robot's tokens. Nothing is allowed egress as ``put``.
     """
     center = f"{keys.ROOT}/{keys.CENTER}/**"
+    # The center's query keys; ingest is added per robot (only its own key), so a robot cannot
+    # deliver reports in another's name.
+    queries = [keys.center(name) for name in keys.CENTER_QUERIES] + [keys.center("robots") + "/**"]
     rules: list[dict[str, Any]] = [
         {"id": "center-all", "permission": "allow", "flows": ["ingress", "egress"],
          "messages": ALL_MESSAGES, "key_exprs": ["**"]},
         {"id": "robot-queries-center", "permission": "allow", "flows": ["ingress"],
-         "messages": ["query"], "key_exprs": [center]},
+         "messages": ["query"], "key_exprs": queries},
         {"id": "center-answers-robot", "permission": "allow", "flows": ["egress"],
          "messages": ["declare_queryable", "reply"], "key_exprs": [center]},
         {"id": "server-subscriptions", "permission": "allow", "flows": ["egress"],
@@ -210,12 +214,14 @@ def server_acl(robots: list[str]) -> dict[str, Any]:
         rules += [
             {"id": f"{robot}-publishes", "permission": "allow", "flows": ["ingress"],
              "messages": ["put", "liveliness_token", "declare_queryable", "reply"], "key_exprs": [own]},
+            {"id": f"{robot}-delivers", "permission": "allow", "flows": ["ingress"],
+             "messages": ["query"], "key_exprs": [keys.center_ingest(robot)]},
             {"id": f"{robot}-is-queried", "permission": "allow", "flows": ["egress"],
              "messages": ["query", "liveliness_query"], "key_exprs": [own]},
         ]
         subjects.append({"id": robot, "usernames": [robot]})
-        policies.append({"id": robot, "rules": [f"{robot}-publishes", f"{robot}-is-queried"],
-                         "subjects": [robot]})
+        own_rules = [f"{robot}-publishes", f"{robot}-delivers", f"{robot}-is-queried"]
+        policies.append({"id": robot, "rules": own_rules, "subjects": [robot]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

@@ -268,7 +268,7 @@ class Uplink:
         if payload is None:  # pruned meanwhile: nothing left to send
             return None
         try:
-            replies = self.node.get(keys.center_ingest(), IngestAck, payload,
+            replies = self.node.get(keys.center_ingest(self.settings.robot_id), IngestAck, payload,
                                     timeout=self.settings.ack_timeout_s)
         except zenoh.ZError as exc:
             return "link", f"get failed: {exc}"

@@ -52,8 +52,9 @@ M = TypeVar("M", bound=Message)
 Policy = Literal["latest", "all"]
 QoS = Literal["sensor", "events"]
 
-#: How long close() waits for worker threads (the whole shutdown must fit in 2 s).
-JOIN_TIMEOUT_S = 0.5
+#: How long close() waits for a handler that is still running (a vision frame takes up to
+#: ~1 s on a loaded 2-core machine); the whole shutdown must fit in 2 s.
+JOIN_TIMEOUT_S = 1.5
 #: Samples an ``all`` subscription may hold before it starts counting drops.
 MAX_BACKLOG = 100_000
 

@@ -96,6 +96,15 @@ class LidarParams(BaseModel):
     wall_beyond: float = Field(
         default=0.5, gt=0, description="returns this far behind, under it: it hangs, no wall, m"
     )
+    hang_split: bool = Field(
+        default=True, description="split what stands on the floor off a tall hanging cluster"
+    )
+    hang_min_height: float = Field(
+        default=2.2, gt=0, description="clusters reaching this high are checked for hanging parts, m"
+    )
+    hang_gap: float = Field(
+        default=0.25, gt=0, description="free height under a point that makes it hang, m"
+    )
     wall_band: float = Field(default=0.12, gt=0, description="half thickness of a wall's face, m")
     wall_min_length: float = Field(default=1.5, gt=0, description="shortest wall run, m")
     wall_max_gap: float = Field(default=1.0, gt=0, description="a gap this long ends a run, m")

@@ -32,11 +32,11 @@ from services.lidar.cloud import (
     voxel_downsample,
     xyz_view,
 )
-from services.lidar.cluster import cluster_points
+from services.lidar.cluster import cluster_points, compact
 from services.lidar.ground import PlaneFit, find_ceiling, find_ground
 from services.lidar.params import LidarParams
 from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, traversability
-from services.lidar.structure import column_means, fit_walls, near_walls, tall_points
+from services.lidar.structure import column_means, fit_walls, hanging_points, near_walls, tall_points
 
 
 @dataclass
@@ -135,6 +135,9 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
             max_length=p.split_max_length, max_width=p.split_max_width,
             group_gap=p.group_gap, group_min_share=p.group_min_share,
         )
+        if p.hang_split:
+            labels[idx] = _split_hanging(pts[idx], heights[idx], vox.counts[idx].astype(np.float64),
+                                         labels[idx], p)
     with timer.stage("boxes"):
         clusters = describe_all(pts, vox.counts.astype(np.float64), labels, raw,
                                 labels[vox.inverse], heights, p)
@@ -160,6 +163,26 @@ def _airborne(points: np.ndarray, keep: np.ndarray, p: LidarParams) -> np.ndarra
                             max_range=p.dust_max_range, max_intensity=p.dust_max_intensity,
                             ring_spacing_deg=p.vertical_resolution_deg,
                             range_jump=p.dust_range_jump)
+
+
+def _split_hanging(pts: np.ndarray, heights: np.ndarray, weights: np.ndarray, labels: np.ndarray,
+                   p: LidarParams) -> np.ndarray:
+    """Labels with each tall cluster's hanging part (``structure.hanging_points``) kept as
+    that cluster and what stands on the floor under and beside it clustered anew."""
+    hang = hanging_points(heights, pts[:, :2], labels, min_height=p.hang_min_height, gap=p.hang_gap,
+                          cell=p.cluster_voxel)
+    if not hang.any():
+        return labels
+    rest = np.isin(labels, np.unique(labels[hang])) & ~hang
+    out = labels.copy()
+    if rest.any():
+        sub = cluster_points(
+            pts[rest], weights[rest], eps=p.eps, min_samples=p.min_samples, voxel=p.cluster_voxel,
+            recluster_eps=p.recluster_eps, max_length=p.split_max_length,
+            max_width=p.split_max_width, group_gap=p.group_gap, group_min_share=p.group_min_share,
+        )
+        out[rest] = np.where(sub >= 0, sub + int(labels.max()) + 1, -1)
+    return compact(out)
 
 
 def _walls(pts: np.ndarray, heights: np.ndarray, obstacle: np.ndarray,

@@ -219,3 +219,36 @@ def near_walls(xy: np.ndarray, walls: list[Wall], band: float) -> np.ndarray:
         off = np.abs(rel @ np.array([-u[1], u[0]]))
         out |= (off <= band) & (t >= -band) & (t <= length + band)
     return out
+
+
+def hanging_points(heights: np.ndarray, xy: np.ndarray, labels: np.ndarray, *, min_height: float,
+                   gap: float, cell: float) -> np.ndarray:
+    """Mask of the points of tall clusters (reaching ``min_height``) that hang: in their
+    bird's-eye ``cell`` a free height of at least ``gap`` lies under them, above the ground
+    or between them and the column's lower returns. A slab sloping down from the ceiling onto
+    a debris pile joins it and the rubble under it in one cluster reaching the ceiling; on
+    the floor, they are apart."""
+    out = np.zeros(len(labels), dtype=bool)
+    ok = labels >= 0
+    if not ok.any():
+        return out
+    top = np.full(int(labels.max()) + 1, -np.inf)
+    np.maximum.at(top, labels[ok], heights[ok])
+    idx = np.flatnonzero(ok & (top[np.maximum(labels, 0)] >= min_height))
+    if len(idx) == 0:
+        return out
+    keys = np.floor(xy[idx] / cell).astype(np.int64)
+    keys -= keys.min(axis=0)
+    col = (labels[idx].astype(np.int64) * (int(keys[:, 0].max()) + 1) + keys[:, 0]) \
+        * (int(keys[:, 1].max()) + 1) + keys[:, 1]
+    order = np.lexsort((heights[idx], col))
+    h, c = heights[idx][order], col[order]
+    first = np.r_[True, c[1:] != c[:-1]]
+    below = np.where(first, 0.0, np.r_[0.0, h[:-1]])  # what lies under each point
+    opened = (h - below >= gap).astype(np.int64)
+    # a point hangs once some gap opened under it in its column: cumulative within the column
+    start = np.flatnonzero(first)
+    run = np.cumsum(opened)
+    run -= np.repeat(run[start] - opened[start], np.diff(np.r_[start, len(h)]))
+    out[idx[order[run > 0]]] = True
+    return out

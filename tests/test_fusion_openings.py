@@ -11,7 +11,14 @@ import pytest
 from common.datasets.carmen import CarmenLaser, beam_geometry, iter_log
 from common.geometry import project
 from common.messages import Calibration, Header, LaserScan
-from services.fusion.openings import door_state, fit_line, prepare, segments, wall_gaps
+from services.fusion.openings import (
+    door_state,
+    fit_line,
+    prepare,
+    recessed_doors,
+    segments,
+    wall_gaps,
+)
 from services.fusion.params import FusionParams
 from tests.test_fusion_support import calibration, door_box, ray_scan
 
@@ -107,8 +114,66 @@ def test_wall_gap_without_a_door_box() -> None:
     assert g.kind == "gap" and g.state == "OPEN" and abs(g.width - DOOR) <= 0.1 and g.passable
     assert g.position_base[0] == pytest.approx(3.0, abs=0.1) and abs(g.position_base[1]) < 0.1
     assert wall_gaps(prepare(ray_scan(corridor_wall(False)), cal), params, 0.5) == []
-    narrow = corridor_wall(True, half=0.2)  # 0.4 m: below gap_min_width
+    narrow = corridor_wall(True, half=0.15)  # 0.3 m: below gap_min_width
     assert wall_gaps(prepare(ray_scan(narrow), cal), params, 0.5) == []
+
+
+def test_narrow_open_doorway_is_found_but_not_passable() -> None:
+    """A 0.45 m doorway (the demo's door B) for a 0.5 m robot: an opening, not a passage."""
+    gaps = wall_gaps(prepare(ray_scan(corridor_wall(True, half=0.225), noise=0.005), calibration()),
+                     FusionParams(), 0.5)
+    assert len(gaps) == 1 and not gaps[0].passable
+    assert abs(gaps[0].width - 0.45) <= 0.03
+
+
+@pytest.mark.parametrize("x", [1.2, 3.0])
+def test_gap_width_from_the_jambs_wall_ends(x: float) -> None:
+    """Near the wall the jambs' faces (0.15 m deep) are seen: they must not narrow the gap."""
+    g = wall_gaps(prepare(ray_scan(corridor_wall(True, x=x), noise=0.005), calibration()),
+                  FusionParams(), 0.5, in_view=False)
+    assert len(g) == 1 and abs(g[0].width - DOOR) <= 0.03
+
+
+def test_gap_behind_the_camera_only_all_round() -> None:
+    """The 2D LiDAR sees all round: a doorway behind the robot is a gap when searched all round."""
+    behind = [((-x1, y1), (-x2, y2)) for (x1, y1), (x2, y2) in corridor_wall(True)]
+    beams = prepare(ray_scan(behind, noise=0.005), calibration())
+    assert wall_gaps(beams, FusionParams(), 0.5) == []
+    g = wall_gaps(beams, FusionParams(), 0.5, in_view=False)
+    assert len(g) == 1 and g[0].position_base[0] == pytest.approx(-3.0, abs=0.1)
+
+
+def framed_wall(recess: float, x: float = 1.5, half: float = DOOR / 2) -> list:
+    """A wall at ``x`` with a closed leaf set ``recess`` back in its frame, jambs each side."""
+    return [((x, -4.0), (x, -half)), ((x, half), (x, 4.0)), ((x, -half), (x + recess, -half)),
+            ((x, half), (x + recess, half)), ((x + recess, -half), (x + recess, half))]
+
+
+def test_closed_door_from_its_recessed_leaf() -> None:
+    cal, params = calibration(), FusionParams()
+    doors = recessed_doors(prepare(ray_scan(framed_wall(0.055), noise=0.005), cal), params)
+    assert len(doors) == 1
+    d = doors[0]
+    assert d.kind == "door" and d.state == "CLOSED" and not d.passable
+    assert abs(d.width - DOOR) <= 0.05 and d.position_base[0] == pytest.approx(1.5, abs=0.1)
+    assert wall_gaps(prepare(ray_scan(framed_wall(0.055), noise=0.005), cal), params, 0.5) == []
+    # a flush leaf (nothing a 2D scan can see), a plain wall, a recess too wide for a door
+    assert recessed_doors(prepare(ray_scan(framed_wall(0.0), noise=0.005), cal), params) == []
+    assert recessed_doors(prepare(ray_scan([((1.5, -4.0), (1.5, 4.0))], noise=0.005), cal),
+                          params) == []
+    assert recessed_doors(prepare(ray_scan(framed_wall(0.055, half=1.2), noise=0.005), cal),
+                          params) == []
+
+
+def test_recess_seen_too_obliquely_is_not_placed() -> None:
+    """Far along the wall the beams land too far apart to place the jambs."""
+    def along(y: float) -> list:
+        return [((x0, y0 + y), (x1, y1 + y)) for (x0, y0), (x1, y1) in framed_wall(0.055)]
+
+    cal, params = calibration(), FusionParams()
+    assert len(recessed_doors(prepare(ray_scan(along(1.0), noise=0.005), cal), params,
+                              in_view=False)) == 1
+    assert recessed_doors(prepare(ray_scan(along(5.0), noise=0.005), cal), params, in_view=False) == []
 
 
 def test_nan_and_bad_ranges_are_counted_and_ignored() -> None:
@@ -205,3 +270,21 @@ def test_real_intel_scan_doorway(data: Path) -> None:
     closed = door_state(beams, box_between(cal, pts[span[0]], pts[span[-1]]), "door", params, 0.5)
     assert closed is not None and closed.state == "CLOSED"
     assert closed.range_inside > 0 and abs(closed.width - np.linalg.norm(pts[span[0]] - pts[span[-1]])) < 0.1
+
+
+def test_fusion_reports_doors_from_the_scan_alone() -> None:
+    """No door box: a closed door (its recess) is reported, then again when it opens (a gap),
+    and the width is reported again when its estimate (the track's median) moves."""
+    from services.fusion.core import Fusion
+
+    f = Fusion("r1", FusionParams(), calibration())
+    reports = []
+    scans = ([framed_wall(0.055)] * 4 + [corridor_wall(True, x=1.5, half=0.4)] * 4
+             + [corridor_wall(True, x=1.5)] * 12)
+    for k, segs in enumerate(scans):
+        res = f.openings_for(ray_scan(segs, stamp=1.0 + 0.1 * k, noise=0.005), None)
+        reports += [(r.label, r.state, round(r.width or 0.0, 2), r.details["passable"]) for r in res.reports]
+    labels = [(label, state, passable) for label, state, _, passable in reports]
+    assert labels[:2] == [("door", "CLOSED", False), ("gap", "OPEN", True)]
+    assert abs(reports[0][2] - DOOR) <= 0.05 and abs(reports[1][2] - 0.8) <= 0.05
+    assert len(reports) >= 3 and abs(reports[-1][2] - DOOR) <= 0.05  # the wider doorway, again

@@ -42,7 +42,7 @@ from common.messages import (
     Vec3,
 )
 from services.fusion import associate as assoc
-from services.fusion.openings import door_state, prepare, wall_gaps
+from services.fusion.openings import door_state, prepare, recessed_doors, wall_gaps
 from services.fusion.params import FusionParams
 from services.fusion.reports import ImageBuffer, Reporter, crop_jpeg
 from services.fusion.shapes import Shape, classify_all, size_ranges
@@ -93,6 +93,19 @@ class _Where:
     box: OrientedBox
 
 
+#: An opening track's reported width is the median of its last this many widths (in its state).
+WIDTH_HISTORY = 50
+
+
+@dataclass
+class _Widths:
+    """An opening track's widths per state: one view may be oblique or clipped; the median is
+    not, and an opened door's gap is measured afresh."""
+
+    seen: dict[str, list[float]] = field(default_factory=dict)
+    reported: float = math.nan
+
+
 def _vec(v: np.ndarray) -> Vec3:
     return (float(v[0]), float(v[1]), float(v[2]))
 
@@ -117,6 +130,7 @@ class Fusion:
         self._floor: FloorAssessment | None = None
         self._last_inaccessible: np.ndarray | None = None
         self._seq = {"objects": 0, "openings": 0}
+        self._widths: dict[int, _Widths] = {}
 
     # --- bookkeeping -------------------------------------------------------------------
 
@@ -397,13 +411,18 @@ class Fusion:
                 o = door_state(beams, _box2d(box), d.role, p, robot_width)
                 if o is not None:
                     found.append(o)
-        found += wall_gaps(beams, p, robot_width, [(o.bearing_right, o.bearing_left) for o in found])
+        boxed = [(o.bearing_right, o.bearing_left) for o in found]
+        all_round = p.gaps_all_round
+        found += wall_gaps(beams, p, robot_width, boxed, in_view=not all_round)
+        found += recessed_doors(beams, p, boxed, in_view=not all_round)
         stamp = scan.header.stamp
         t_base_l2d = calib.T_base_lidar3d @ invert(calib.T_cam_lidar3d) @ calib.T_cam_lidar2d
         pose = self._pose(stamp)
         base = transform(t_base_l2d, np.array([o.position_base for o in found]).reshape(-1, 3))
         site = transform(pose.matrix, base)
         tracks = self.openings.update(site, stamp, ["opening"] * len(found))
+        live = {t.id for t in self.openings.tracks}
+        self._widths = {k: v for k, v in self._widths.items() if k in live}
         header = self._header(stamp, "openings")
         out, reports = [], []
         for o, t, pb, ps in zip(found, tracks, base, site, strict=True):
@@ -411,9 +430,16 @@ class Fusion:
             o = o.model_copy(update={"position_base": _vec(pb), "position_site": _vec(ps),
                                      "track_id": t.id})
             out.append(o)
-            if self.openings.confirmed(t) and t.state is not None and t.state != t.reported_state:
-                t.reported_state = t.state
-                reports.append(self.reporter.opening(o.model_copy(update={"state": t.state}), header))
+            w = self._widths.setdefault(t.id, _Widths())
+            w.seen[o.state] = [*w.seen.get(o.state, [])[-(WIDTH_HISTORY - 1):], o.width]
+            if not self.openings.confirmed(t) or t.state not in w.seen:
+                continue
+            width = float(np.median(w.seen[t.state]))
+            if t.state != t.reported_state or abs(width - w.reported) > p.report_width_change:
+                t.reported_state, w.reported = t.state, width
+                passable = t.state == "OPEN" and width > robot_width + 2.0 * p.passage_margin
+                reports.append(self.reporter.opening(o.model_copy(update={
+                    "state": t.state, "width": width, "passable": passable}), header))
         return FrameResult(openings=Openings(header=header, openings=out), reports=reports)
 
 

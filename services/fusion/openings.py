@@ -22,9 +22,21 @@ either neighbour differs by more than 0.4 m (eq. 8). Here:
   run of beams that pass behind the wall, each edge placed half way between the last beam
   on the wall and the first one through, on the wall line.
 
-Without a door box, a run of beams behind a straight wall, entered and left by range jumps
-larger than the threshold, between ``gap_min_width`` and ``gap_max_width`` wide, is a
-``gap`` opening (the "gaps in the wall" of paper 001's related work [25]).
+Without a door box (the COCO detector has none), in the camera's view or all round:
+
+- **Gaps** (the "gaps in the wall" of paper 001's related work [25]): two collinear wall
+  segments, each at least ``gap_min_wall_length`` long, with mostly beams more than
+  ``recess_max`` behind their line between them (or no returns) and nothing in front of it.
+  The width is paper 001's law of cosines between the two edge beams, the edges being the
+  jambs: each wall's last beam on its face (points of a jamb's face, behind the line, are
+  passed over) and the first beam past it, half way between them on the wall line, or the
+  jamb's face itself when the scan sees it. Seen so obliquely that those two beams lie more
+  than ``edge_max_spacing`` apart along the wall, an edge cannot be placed: no opening.
+- **Closed doors**: a leaf sits back in its frame (a real door's is a few cm behind the
+  wall's face), so a closed door is a door-wide run of beams ``recess_min``–``recess_max``
+  behind a straight wall's face, flat and parallel to it, with the face on both sides; its
+  width comes from its jambs as a gap's. A leaf flush with the wall is invisible to a 2D
+  scan.
 
 Ranges: NaN (and negative, or below ``range_min``) are invalid and dropped (counted);
 ``inf`` or ``≥ range_max`` is "no return": the beam went through, so it counts as
@@ -53,6 +65,10 @@ MIN_LEAF_SHARE = 0.5
 #: A wall gap may have this many other segments (jambs, a door leaf, the room behind)
 #: between its walls.
 GAP_LOOKAHEAD = 8
+#: Sine of the largest angle between a gap's two walls (each fitted alone) and their line.
+MAX_WALL_TURN = math.sin(math.radians(5.0))
+#: Openings found this near each other (m, centres) are one.
+SAME_OPENING = 0.3
 
 
 @dataclass(frozen=True)
@@ -321,7 +337,7 @@ def runs(beams: Beams, idx: np.ndarray) -> list[np.ndarray]:
     if len(idx) < 2:
         return [idx] if len(idx) and beams.valid[idx[0]] else []
     pts = _points(beams, idx)
-    step = np.abs(np.diff(beams.angle[idx]))
+    step = np.abs((np.diff(beams.angle[idx]) + math.pi) % (2.0 * math.pi) - math.pi)  # across ±π too
     gaps = np.hypot(*np.diff(pts, axis=0).T)
     with np.errstate(invalid="ignore"):
         cut = ~(beams.valid[idx][:-1] & beams.valid[idx][1:]) | \
@@ -352,70 +368,203 @@ def segments(beams: Beams, idx: np.ndarray, tolerance: float, min_points: int) -
             stack += [run[:k], run[k:]]
         else:
             out.append(run)
-    return sorted(out, key=lambda seg: int(seg[0]))
+    rank = np.zeros(len(beams.angle), dtype=np.intp)
+    rank[idx] = np.arange(len(idx))
+    return sorted(out, key=lambda seg: int(rank[seg[0]]))
 
 
-def _gap(beams: Beams, a: np.ndarray, b: np.ndarray, region: np.ndarray, params: FusionParams,
-         robot_width: float) -> Opening | None:
-    """The opening between wall segments ``a`` and ``b`` (``region``: a's last beam … b's
-    first, in angle order), if they are one straight wall with a passage between them."""
+def _jamb(beams: Beams, wall: int, past: int, line: Line, tolerance: float
+          ) -> tuple[np.ndarray, float]:
+    """A jamb's edge on the wall line between beam ``wall`` (the last one on the wall) and
+    beam ``past`` (the first one past the jamb), and how far apart the two lie along it.
+
+    The edge lies between the wall point (projected square onto the line, so a point on
+    the jamb's face gives the jamb itself) and where beam ``past`` crosses the line; the
+    middle is off by at most half that spacing. When beam ``past`` lands on the jamb's
+    face too (square behind the wall point, within ``tolerance``) the jamb is measured.
+    """
+    p, q = _points(beams, np.array([wall, past]))
+    on_wall = p - (p @ line.normal - line.offset) * line.normal
+    along = np.array([-line.normal[1], line.normal[0]])
+    if beams.valid[past] and q @ line.normal - line.offset > 0 and abs((q - p) @ along) <= tolerance:
+        return on_wall, 0.0
+    r = float(line.range_along(beams.angle[[past]])[0])
+    if not math.isfinite(r):
+        return on_wall, math.inf
+    a = float(beams.angle[past])
+    crossing = r * np.array([math.cos(a), math.sin(a)])
+    return (on_wall + crossing) / 2.0, float(np.hypot(*(crossing - on_wall)))
+
+
+def _edges(beams: Beams, order: np.ndarray, k_right: int, k_left: int, line: Line,
+           params: FusionParams) -> _Edges | None:
+    """The opening between wall beams ``order[k_right]`` and ``order[k_left]`` (the jambs'
+    last wall beams, ``k_right < k_left``), or None when seen too obliquely to place them."""
+    tol = params.jamb_tolerance
+    right, s_right = _jamb(beams, int(order[k_right]), int(order[k_right + 1]), line, tol)
+    left, s_left = _jamb(beams, int(order[k_left]), int(order[k_left - 1]), line, tol)
+    if max(s_right, s_left) > params.edge_max_spacing:
+        return None
+    return _Edges(math.atan2(right[1], right[0]), float(np.hypot(*right)),
+                  math.atan2(left[1], left[0]), float(np.hypot(*left)))
+
+
+def _opening(beams: Beams, kind: str, state: str, edges: _Edges, inside: np.ndarray,
+             right: np.ndarray, left: np.ndarray, confidence: float, passable: bool) -> Opening:
+    centre = edges.centre()
+    return Opening(
+        kind=kind, state=state, distance=float(np.hypot(*centre)), width=edges.width(),
+        passable=passable, bearing_left=edges.a_left, bearing_right=edges.a_right,
+        range_inside=_mean(beams, inside), range_left=_mean(beams, left),
+        range_right=_mean(beams, right), position_base=(float(centre[0]), float(centre[1]), 0.0),
+        position_site=(float(centre[0]), float(centre[1]), 0.0), confidence=confidence,
+    )
+
+
+def _wall_end(on: np.ndarray, k: int, step: int, stop: int) -> int | None:
+    """From a wall segment's end ``k``, its last beam on the wall's face toward the opening
+    (``step`` +1 or −1): back past points of the jamb's face, then on along the face while
+    the beams stay on it (a short piece of wall split off at the corner; a few noisy beams
+    do not end it), short of ``stop``."""
+    while not on[k]:
+        k -= step
+        if not 0 <= k < len(on) or k == stop:
+            return None
+    while True:  # a noisy beam or a few (up to BRIDGE) on the face do not end it
+        ahead = [j for j in range(k + step, k + step * (BRIDGE + 2), step)
+                 if (j - stop) * step < 0 and on[j]]
+        if not ahead:
+            return k
+        k = ahead[0]
+
+
+def _gap(beams: Beams, a: np.ndarray, b: np.ndarray, order: np.ndarray, position: dict[int, int],
+         params: FusionParams, robot_width: float) -> Opening | None:
+    """The opening between wall segments ``a`` and ``b`` (``order``: the searched beams in
+    angle order, ``position`` a beam's place in it), if they are one straight wall with a
+    passage between them. Its edges are the jambs: the wall's end beams on each side."""
     walls = np.concatenate([a, b])
     pts = _points(beams, walls)
     n, off = _tls(pts)
     if np.abs(pts @ n - off).max() > 2.0 * params.wall_tolerance:
         return None
-    line = Line(n, off, 0.0, len(walls))
-    between = region[1:-1]
-    if len(between) == 0:
+    direction = np.array([-n[1], n[0]])
+    along = pts @ direction
+    if min(np.ptp(along[:len(a)]), np.ptp(along[len(a):])) < params.gap_min_wall_length:
         return None
-    depth = beams.range[between] - line.range_along(beams.angle[between])
-    behind = beams.through[between] | (depth > params.wall_tolerance)
-    if (depth < -params.wall_tolerance).sum() > BRIDGE or behind.mean() < 0.5:
+    if any(abs(_tls(part)[0] @ direction) > MAX_WALL_TURN for part in (pts[:len(a)], pts[len(a):])):
+        return None  # two walls (or a wall and a thing's face) meeting at an angle
+    line = Line(n, off, 0.0, len(walls))
+    first = position[int(a[0])]
+    span = order[first: position[int(b[-1])] + 1]
+    depth = _smooth(_points(beams, span) @ n - off)  # square to the wall (a leaf's recess)
+    on = beams.valid[span] & (np.abs(depth) <= params.jamb_tolerance)
+    k_b = position[int(b[0])] - first
+    k_a = _wall_end(on, position[int(a[-1])] - first, 1, k_b)
+    k_b_end = _wall_end(on, k_b, -1, -1 if k_a is None else k_a)
+    if k_a is None or k_b_end is None or k_b_end - k_a < 2:
+        return None
+    between = span[k_a + 1: k_b_end]
+    inner = depth[k_a + 1: k_b_end]
+    behind = beams.through[between] | (inner > params.recess_max)
+    if (inner < -params.wall_tolerance).sum() > BRIDGE or behind.mean() < 0.5:
         return None  # something stands in the gap, nearer than the wall line
-    edges = _gap_edges(beams, region, np.r_[False, behind, False], between, line)
+    edges = _edges(beams, span, k_a, k_b_end, line, params)
     if edges is None:
         return None
     width = edges.width()
     if not params.gap_min_width <= width <= params.gap_max_width:
         return None
-    centre = edges.centre()
-    mean_depth = float(np.nanmean(np.where(beams.through[between], beams.range_max, depth)))
-    return Opening(
-        kind="gap", state="OPEN", distance=float(np.hypot(*centre)), width=width,
-        passable=bool(width > robot_width + 2.0 * params.passage_margin),
-        bearing_left=edges.a_left, bearing_right=edges.a_right,
-        range_inside=_mean(beams, between), range_left=_mean(beams, b), range_right=_mean(beams, a),
-        position_base=(float(centre[0]), float(centre[1]), 0.0),
-        position_site=(float(centre[0]), float(centre[1]), 0.0),
-        confidence=_confidence(mean_depth, params.open_threshold),
-    )
+    mean_depth = float(np.mean(np.where(beams.through[between], beams.range_max, inner)))
+    return _opening(beams, "gap", "OPEN", edges, between, a, b,
+                    _confidence(mean_depth, params.open_threshold),
+                    bool(width > robot_width + 2.0 * params.passage_margin))
+
+
+def _orders(beams: Beams, in_view: bool) -> list[np.ndarray]:
+    """The beams to search, in angle order: those in the camera's view, or all round twice,
+    the seam (where the order starts) half a turn apart, so that an opening across one
+    seam is whole in the other order."""
+    if in_view:
+        return [np.flatnonzero(beams.in_view)]
+    idx = np.flatnonzero(beams.valid | beams.through)
+    return [idx, np.roll(idx, len(idx) // 2)]
+
+
+def _add(out: list[Opening], o: Opening, exclude: Sequence[tuple[float, float]]) -> None:
+    """Keep ``o`` unless a door box explains it (``exclude``: (right, left) angle intervals)
+    or it was found already (from the other seam)."""
+    if any(o.bearing_right < hi and o.bearing_left > lo for lo, hi in exclude):
+        return
+    if any(math.dist(o.position_base, f.position_base) < SAME_OPENING for f in out):
+        return
+    out.append(o)
 
 
 def wall_gaps(beams: Beams, params: FusionParams, robot_width: float,
-              exclude: Sequence[tuple[float, float]] = ()) -> list[Opening]:
-    """Openings in straight walls of the in-view scan, without a door box: two collinear
-    wall segments with nothing in front of their line between them, and mostly beams
-    behind it (or no returns); the opening is the longest run of those. The search goes on
-    after the second wall, so one doorway is one opening.
+              exclude: Sequence[tuple[float, float]] = (), in_view: bool = True) -> list[Opening]:
+    """Openings in straight walls of the scan (in the camera's view, or all of it), without
+    a door box: two collinear wall segments with nothing in front of their line between
+    them, and mostly beams behind it (or no returns); the opening lies between their end
+    beams. The search goes on after the second wall, so one doorway is one opening.
 
     ``exclude`` holds (right, left) angle intervals already explained by door boxes.
     """
-    idx = np.flatnonzero(beams.in_view)
-    segs = segments(beams, idx, params.wall_tolerance, params.gap_min_wall_beams)
-    position = {int(b): k for k, b in enumerate(idx)}
     out: list[Opening] = []
-    si = 0
-    while si < len(segs):
-        nxt = si + 1
-        a = segs[si]
-        for sj in range(si + 1, min(len(segs), si + 1 + GAP_LOOKAHEAD)):
-            b = segs[sj]
-            region = idx[position[int(a[-1])]: position[int(b[0])] + 1]
-            o = _gap(beams, a, b, region, params, robot_width)
-            if o is not None:
-                if not any(o.bearing_right < hi and o.bearing_left > lo for lo, hi in exclude):
-                    out.append(o)
-                nxt = sj
-                break
-        si = nxt
+    for idx in _orders(beams, in_view):
+        segs = segments(beams, idx, params.wall_tolerance, params.gap_min_wall_beams)
+        position = {int(b): k for k, b in enumerate(idx)}
+        si = 0
+        while si < len(segs):
+            nxt = si + 1
+            for sj in range(si + 1, min(len(segs), si + 1 + GAP_LOOKAHEAD)):
+                o = _gap(beams, segs[si], segs[sj], idx, position, params, robot_width)
+                if o is not None:
+                    _add(out, o, exclude)
+                    nxt = sj
+                    break
+            si = nxt
+    return out
+
+
+def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(first, last) of each run of True."""
+    edges = np.flatnonzero(np.diff(np.r_[0, mask.astype(np.int8), 0]))
+    return [(int(lo), int(hi) - 1) for lo, hi in zip(edges[::2], edges[1::2], strict=True)]
+
+
+def recessed_doors(beams: Beams, params: FusionParams, exclude: Sequence[tuple[float, float]] = (),
+                   in_view: bool = True) -> list[Opening]:
+    """Closed doors without a door box: a leaf set back in its frame is a door-wide run of
+    beams ``recess_min``–``recess_max`` behind a straight wall's face, flat and parallel to
+    it, with the wall's face on both sides (the jambs). Seen too obliquely (the jambs'
+    beams farther apart than ``edge_max_spacing`` along the wall) it is not placed.
+    """
+    m = params.gap_min_wall_beams
+    out: list[Opening] = []
+    for run in (r for idx in _orders(beams, in_view) for r in runs(beams, idx)):
+        if len(run) < 2 * m + 3:
+            continue
+        pts = _points(beams, run)
+        line = fit_line(pts, params.jamb_tolerance)
+        if line is None or line.inliers < 2 * m:
+            continue
+        depth = _smooth(pts @ line.normal - line.offset)
+        wall = np.abs(depth) <= params.jamb_tolerance
+        recess = (depth > params.recess_min) & (depth < params.recess_max)
+        for lo, hi in _true_runs(recess):
+            if lo < m or hi > len(run) - 1 - m or not (
+                    wall[lo - m:lo].all() and wall[hi + 1:hi + 1 + m].all()):
+                continue
+            leaf = depth[lo:hi + 1]
+            core = leaf[len(leaf) // 10: len(leaf) - len(leaf) // 10]  # the jambs' faces out
+            if np.mean(np.abs(core - np.median(core)) <= params.jamb_tolerance) < 0.9:
+                continue  # not a flat leaf parallel to the wall
+            edges = _edges(beams, run, lo - 1, hi + 1, line, params)
+            if edges is None or not params.gap_min_width <= edges.width() <= params.closed_max_width:
+                continue
+            o = _opening(beams, "door", "CLOSED", edges, run[lo:hi + 1], run[lo - m:lo],
+                         run[hi + 1:hi + 1 + m], _confidence(float(np.median(core)), params.recess_min),
+                         passable=False)
+            _add(out, o, exclude)
     return out

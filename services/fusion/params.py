@@ -106,9 +106,28 @@ class FusionParams(BaseModel):
         default=None, gt=0, description="passable if wider (default: the calibration's robot_width), m"
     )
     passage_margin: float = Field(default=0.05, ge=0, description="clearance each side, m")
-    gap_min_width: float = Field(default=0.6, gt=0, description="wall gaps narrower are ignored, m")
+    gap_min_width: float = Field(
+        default=0.35, gt=0, description="wall gaps (and closed doors) narrower are ignored, m"
+    )
     gap_max_width: float = Field(default=2.5, gt=0, description="wall gaps wider are ignored, m")
     gap_min_wall_beams: int = Field(default=4, ge=2, description="wall beams needed each side of a gap")
+    gap_min_wall_length: float = Field(
+        default=0.5, gt=0, description="straight wall needed each side of a gap, m"
+    )
+    gaps_all_round: bool = Field(
+        default=True, description="look for wall gaps and closed doors in the whole scan, not only in view"
+    )
+    jamb_tolerance: float = Field(
+        default=0.02, gt=0, description="a beam this near the wall line is on the wall at a jamb, m"
+    )
+    edge_max_spacing: float = Field(
+        default=0.15, gt=0,
+        description="beams farther apart along the wall at a jamb: too oblique (each edge is off by half), m",
+    )
+    recess_max: float = Field(
+        default=0.12, gt=0, description="a closed leaf lies at most this far behind its wall's face, m"
+    )
+    closed_max_width: float = Field(default=1.6, gt=0, description="wider recesses are not a door, m")
     opening_kinds: list[str] = Field(
         default_factory=lambda: ["door", "window"], description="detection roles whose state is checked"
     )
@@ -119,6 +138,9 @@ class FusionParams(BaseModel):
     max_age: float = Field(default=2.0, gt=0, description="unseen this long (sensor time), dropped, s")
     smoothing: float = Field(default=0.5, gt=0, le=1, description="weight of a new position")
     state_hits: int = Field(default=2, ge=1, description="an opening's new state must repeat")
+    report_width_change: float = Field(
+        default=0.03, gt=0, description="an opening is reported again when its width moves this much, m"
+    )
     hazard_gate: float = Field(default=1.5, gt=0, description="hazard tracks gating, m")
     inaccessible_ahead: float = Field(
         default=1.5, ge=0, description="an inaccessible area is reported this far ahead, m"
@@ -140,6 +162,8 @@ class FusionParams(BaseModel):
             raise ValueError("lying_min_length must be below lying_max_length")
         if self.gap_min_width >= self.gap_max_width:
             raise ValueError("gap_min_width must be below gap_max_width")
+        if self.recess_min >= self.recess_max:
+            raise ValueError("recess_min must be below recess_max")
         return self
 
     def slop(self) -> float:

@@ -110,6 +110,15 @@ def test_demo_reports_the_synthetic_sites_people_openings_and_hazards(tmp_path: 
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout)
     assert out["ok"] and all(c["found"] for c in out["people_check"])
-    assert out["openings"], "no opening reached the center"
+    from services.sim.render import Simulator
+    from services.sim.scene import load_scene
+
+    truth = Simulator(load_scene("default")).ground_truth()
+    for door in truth.doors:  # open, too narrow, closed: each arrives with its state
+        near = [o for o in out["openings"] if o.get("position")
+                and math.dist(o["position"][:2], door.position_site[:2]) <= 0.6]
+        assert any(o["state"] == door.state for o in near), (door, out["openings"])
+        if door.clear_width > 0:
+            assert any(abs(o["width"] - door.clear_width) <= 0.1 for o in near), (door, near)
     assert any(h["label"] in ("collapsed_ceiling", "low_clearance") for h in out["hazards"])
     assert np.isfinite([v["position"][0] for v in out["victims"]]).all()

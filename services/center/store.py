@@ -34,13 +34,12 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from common.messages import Report
+from common.sqlite import Database, Synchronous
 from services.center.geo import GeoOrigin
 from services.center.params import Params, QueryError
-
-Synchronous = Literal["NORMAL", "FULL"]
 
 #: Query name → report kind of the objects it lists.
 OBJECT_QUERIES: dict[str, str] = {
@@ -197,48 +196,24 @@ class Store:
                  synchronous: Synchronous = "FULL", geo_origin: GeoOrigin | None = None) -> None:
         if not merge_m > 0:
             raise ValueError(f"merge distance must be > 0, not {merge_m}")
-        if synchronous not in ("NORMAL", "FULL"):
-            raise ValueError(f"synchronous must be NORMAL or FULL, not {synchronous!r}")
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._db = Database(path, synchronous)
+        self.path = self._db.path
         self.merge_m = float(merge_m)
         self._wlock = threading.Lock()
-        self._w = self._connect(synchronous)
+        self._w = self._db.writer
         self._w.executescript(_SCHEMA)
-        self._readers: list[sqlite3.Connection] = []
-        self._rlock = threading.Lock()
-        self._local = threading.local()
         self._configured_geo = geo_origin
         self._load_state()
 
     # --- connections ------------------------------------------------------------------
 
-    def _connect(self, synchronous: Synchronous) -> sqlite3.Connection:
-        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                               timeout=30.0)
-        conn.execute("PRAGMA journal_mode=WAL")
-        conn.execute(f"PRAGMA synchronous={synchronous}")
-        return conn
-
     def _reader(self) -> sqlite3.Connection:
-        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
-        if conn is None:
-            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                                   timeout=30.0)
-            conn.execute("PRAGMA query_only=1")
-            self._local.conn = conn
-            with self._rlock:
-                self._readers.append(conn)
-        return conn
+        return self._db.reader()
 
     def close(self) -> None:
         """Close every connection (a WAL checkpoint happens on the writer's close)."""
-        with self._rlock:
-            for conn in self._readers:
-                conn.close()
-            self._readers.clear()
         with self._wlock:
-            self._w.close()
+            self._db.close()
 
     def _load_state(self) -> None:
         """Counters, extents and the geographic origin, so planning needs no COUNT(*)."""

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from common.sqlite import Database
+
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS outbox (
     seq INTEGER PRIMARY KEY,
@@ -47,25 +49,15 @@ class Outbox:
     """The on-disk queue; writes from one thread, :meth:`payload` from any thread."""
 
     def __init__(self, path: str | Path, synchronous: Literal["NORMAL", "FULL"] = "FULL") -> None:
-        if synchronous not in ("NORMAL", "FULL"):
-            raise ValueError(f"synchronous must be NORMAL or FULL, not {synchronous!r}")
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._w = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                                  timeout=30.0)
-        self._w.execute("PRAGMA journal_mode=WAL")
-        self._w.execute(f"PRAGMA synchronous={synchronous}")
+        self._db = Database(path, synchronous)
+        self.path = self._db.path
+        self._w = self._db.writer
         self._w.executescript(_SCHEMA)
-        self._local = threading.local()
-        self._readers: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
 
     def close(self) -> None:
         with self._lock:
-            for conn in self._readers:
-                conn.close()
-            self._readers.clear()
-            self._w.close()
+            self._db.close()
 
     def _tx(self, fn: Any, *args: Any) -> Any:
         with self._lock:
@@ -135,15 +127,7 @@ class Outbox:
         return counts(self._reader())
 
     def _reader(self) -> sqlite3.Connection:
-        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
-        if conn is None:
-            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False,
-                                   timeout=30.0)
-            conn.execute("PRAGMA query_only=1")
-            self._local.conn = conn
-            with self._lock:
-                self._readers.append(conn)
-        return conn
+        return self._db.reader()
 
 
 def counts(conn: sqlite3.Connection, now: float | None = None) -> dict[str, Any]:

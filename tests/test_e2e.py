@@ -106,7 +106,7 @@ def test_kitti_through_the_whole_system(procs, data: Path, tmp_path: Path) -> No
 
 def test_demo_reports_the_synthetic_sites_people_openings_and_hazards(tmp_path: Path) -> None:
     res = subprocess.run([*SARBOT, "demo", "--json", "--state-dir", str(tmp_path)],
-                         capture_output=True, text=True, timeout=300)
+                         capture_output=True, text=True, timeout=240)
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout)
     assert out["ok"] and all(c["found"] for c in out["people_check"])

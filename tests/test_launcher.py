@@ -77,3 +77,35 @@ def test_plan_puts_routers_first_and_wires_endpoints(tmp_path: Path) -> None:
     assert [sp.name for sp in plan("server", s, None)] == ["server-router", "center"]
     no_replay = UpSettings.build({"source": None})
     assert {"camera", "lidar3d", "lidar2d", "odom"} <= {sp.name for sp in plan("robot", no_replay, None)}
+
+
+def test_children_stop_when_the_launcher_is_killed(tmp_path) -> None:
+    """kill -9 of the launcher must not leave its services running unsupervised."""
+    import os
+    import signal
+    import subprocess
+
+    script = tmp_path / "launch.py"
+    script.write_text(
+        "import sys, time\n"
+        "from services.launcher.supervisor import Spec, Supervisor\n"
+        f"sup = Supervisor([Spec('sleeper', {SLEEPER!r})], color=False)\n"
+        "sup.start()\n"
+        "print(sup.pid('sleeper'), flush=True)\n"
+        "time.sleep(60)\n")
+    launcher = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    assert launcher.stdout is not None
+    child = int(launcher.stdout.readline())
+    # kill only once the child is up and quiet (a child writing to a dead pipe dies anyway)
+    assert "sleeping" in launcher.stdout.readline()
+    launcher.send_signal(signal.SIGKILL)
+    launcher.wait(10)
+
+    def gone() -> bool:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return True
+        with open(f"/proc/{child}/stat") as f:
+            return f.read().split()[2] == "Z"
+    wait_for(gone, 10, "the child to stop with its launcher")

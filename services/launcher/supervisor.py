@@ -6,6 +6,7 @@ Plain process management, no zenoh: the launcher CLI adds liveliness on top.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import signal
 import subprocess
@@ -17,6 +18,16 @@ from dataclasses import dataclass, field
 from typing import IO, Literal
 
 State = Literal["starting", "running", "backoff", "stopped", "exited"]
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:
+    """In the child, before exec: get SIGTERM when the launcher dies, even by SIGKILL, so no
+    service outlives the process that would restart it (Linux; elsewhere a no-op)."""
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 COLORS = ("36", "33", "35", "32", "34", "31", "96", "93", "95", "92")
 
 
@@ -77,7 +88,7 @@ class Supervisor:
         env = {**os.environ, "PYTHONUNBUFFERED": "1", **child.spec.env}
         child.proc = subprocess.Popen(
             child.spec.argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-            start_new_session=True, bufsize=1,
+            start_new_session=True, bufsize=1, preexec_fn=_die_with_parent,
         )
         child.state, child.started_at = "running", time.monotonic()
         threading.Thread(target=self._pump, args=(child, child.proc), daemon=True).start()

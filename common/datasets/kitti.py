@@ -22,6 +22,16 @@ from common.geometry import (
 )
 from common.messages import Calibration
 
+#: The classes the evaluations score (``sarbot eval lidar|fusion``).
+EVAL_CLASSES = ("Car", "Pedestrian", "Cyclist")
+_EVAL_CLASS_OF = {c.lower(): c for c in EVAL_CLASSES}
+
+
+def eval_class(label_type: str) -> str | None:
+    """The evaluated class a label type names, in any case (other KITTI-format sets, such as
+    the Argoverse conversion, spell them in capitals), or None."""
+    return _EVAL_CLASS_OF.get(label_type.lower())
+
 
 class DatasetError(ValueError):
     """A data file is missing or malformed; the message names the file (and line)."""
@@ -384,7 +394,8 @@ def open_raw_drive(path: str | Path) -> KittiRawDrive:
 
 
 __all__ = [
-    "DatasetError", "KittiLabel", "KittiObjectFrame", "homogeneous", "iter_object_frames",
+    "EVAL_CLASSES", "DatasetError", "eval_class", "KittiLabel", "KittiObjectFrame", "homogeneous",
+    "iter_object_frames",
     "plane_in_velo", "read_image", "read_labels", "read_plane", "read_velodyne",
     "KittiRawDrive", "OxtsPacket", "RawFrame", "open_raw_drive", "oxts_pose", "oxts_site_poses",
     "parse_timestamp", "read_oxts", "read_timestamps",

@@ -34,9 +34,11 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from common.datasets.kitti import (
+    EVAL_CLASSES,
     DatasetError,
     KittiLabel,
     KittiObjectFrame,
+    eval_class,
     iter_object_frames,
     plane_in_velo,
 )
@@ -46,14 +48,13 @@ from services.fusion.associate import iou_matrix
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
 
-CLASSES = ("Car", "Pedestrian", "Cyclist")
+CLASSES = EVAL_CLASSES
 MODALITIES = ("camera", "lidar", "camera+lidar")
 COCO_TO_KITTI = {"person": "Pedestrian", "car": "Car", "truck": "Car", "bus": "Car",
                  "bicycle": "Cyclist", "motorbike": "Cyclist", "motorcycle": "Cyclist"}
 SHAPE_TO_KITTI = {"person": "Pedestrian", "person_lying": "Pedestrian", "vehicle": "Car",
                   "cyclist": "Cyclist"}
 RIDDEN = ("bicycle", "motorbike", "motorcycle")
-_CLASS_OF = {c.lower(): c for c in CLASSES}  # other KITTI-format sets spell them in capitals
 
 
 @dataclass(frozen=True)
@@ -97,7 +98,7 @@ def targets(frame: KittiObjectFrame, points: np.ndarray, calib: Calibration,
     cam_pts = points[:, :3] @ calib.T_cam_lidar3d[:3, :3].T + calib.T_cam_lidar3d[:3, 3]
     out = []
     for label in frame.labels():
-        cls = _CLASS_OF.get(label.type.lower())
+        cls = eval_class(label.type)
         if cls is None:
             continue
         centre_cam = label.center_cam()

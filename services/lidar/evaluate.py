@@ -21,9 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from common.datasets.kitti import (
+    EVAL_CLASSES,
     DatasetError,
     KittiLabel,
     KittiObjectFrame,
+    eval_class,
     iter_object_frames,
     plane_in_velo,
 )
@@ -32,8 +34,7 @@ from services.lidar.ground import PlaneFit
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
 
-CLASSES = ("Car", "Pedestrian", "Cyclist")
-_CLASS_OF = {c.lower(): c for c in CLASSES}
+CLASSES = EVAL_CLASSES
 MAX_GROUND_ANGLE_DEG = 2.0
 MAX_GROUND_HEIGHT_M = 0.10
 
@@ -118,7 +119,7 @@ def frame_targets(
     xyz = cloud[:, :3].astype(np.float64)
     out = []
     for label in frame.labels():
-        cls = _CLASS_OF.get(label.type.lower())
+        cls = eval_class(label.type)
         if cls is None:
             continue
         centre = (t_velo_cam @ np.append(label.center_cam(), 1.0))[:3]

@@ -123,7 +123,7 @@ class Uplink:
             t.start()
         history = recovery = None
         if settings.history:
-            history = zenoh.ext.HistoryConfig(detect_late_publishers=True)
+            history = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=100_000)
             recovery = zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True)
         self._sub = zenoh.ext.declare_advanced_subscriber(
             node.session, keys.reports(settings.robot_id), self._on_sample,

@@ -193,8 +193,10 @@ def describe_all(
     centre_of_run[rslot] = centroid
     raw_sorted = raw[rg.order]
     dist2 = ((raw_sorted - centre_of_run[rrun]) ** 2).sum(axis=1)
-    pick = np.lexsort((dist2, rrun))
-    closest = raw_sorted[pick[np.r_[True, rrun[pick][1:] != rrun[pick][:-1]]]][rslot]
+    # the first point of each run at its run's smallest distance
+    nearest = np.flatnonzero(dist2 == np.minimum.reduceat(dist2, rg.first)[rrun])
+    firsts = nearest[np.r_[True, rrun[nearest][1:] != rrun[nearest][:-1]]]
+    closest = raw_sorted[firsts][rslot]
     rng = np.linalg.norm(closest, axis=1)
     # object centre: L-shape rectangle, completed to a vehicle where only one side shows
     lyaw = lshape_yaws(pts[:, :2], g, p.lshape_angle_step_deg)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,22 +71,44 @@ class Voxels:
     counts: np.ndarray
 
 
+def cell_keys(xyz: np.ndarray, size: float) -> np.ndarray:
+    """Row-major index of each point's ``size``-metre cell in the grid spanning the points,
+    over all of ``xyz``'s columns: two points share a key exactly when they share a cell.
+
+    Column by column (numpy reduces an N×3 array over axis 0 one row of three values per
+    inner loop, several times slower than a strided pass per column), and 32-bit where the
+    grid allows, which sorts a third faster.
+    """
+    inv = 1.0 / size
+    cols = [np.floor(xyz[:, k] * inv) for k in range(xyz.shape[1])]
+    lows = [c.min() if len(c) else 0.0 for c in cols]
+    dims = [int(c.max() - lo) + 1 if len(c) else 1 for c, lo in zip(cols, lows, strict=True)]
+    dtype: type[np.signedinteger] = np.int32 if math.prod(dims) < 2**31 else np.int64
+    key: np.ndarray = np.zeros(len(xyz), dtype=dtype)
+    for c, lo, dim in zip(cols, lows, dims, strict=True):
+        key *= dim
+        c -= lo
+        key += c.astype(dtype)
+    return key
+
+
 def voxel_downsample(xyz: np.ndarray, size: float) -> Voxels:
-    """Mean of the points in each ``size``-metre voxel (what Open3D's voxel_down_sample does)."""
+    """Mean of the points in each ``size``-metre voxel (what Open3D's voxel_down_sample does);
+    voxels in key order. Works for any number of columns (bird's-eye cells on N×2)."""
+    dim = xyz.shape[1] if xyz.ndim == 2 else 3
     if len(xyz) == 0:
-        return Voxels(np.zeros((0, 3)), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
-    cell = np.floor(xyz * (1.0 / size)).astype(np.int64)
-    cell -= cell.min(axis=0)
-    dims = cell.max(axis=0) + 1
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        return Voxels(np.zeros((0, dim)), np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.intp))
+    key = cell_keys(xyz, size)
     order = np.argsort(key)
     sorted_key = key[order]
-    new_voxel = np.r_[True, sorted_key[1:] != sorted_key[:-1]]
+    new_voxel = np.empty(len(key), dtype=bool)
+    new_voxel[0] = True
+    np.not_equal(sorted_key[1:], sorted_key[:-1], out=new_voxel[1:])
     inverse = np.empty(len(key), dtype=np.intp)
     inverse[order] = np.cumsum(new_voxel) - 1
     n = int(inverse[order[-1]]) + 1
     counts = np.bincount(inverse, minlength=n)
-    means = np.stack([np.bincount(inverse, xyz[:, k], n) for k in range(3)], axis=1)
+    means = np.stack([np.bincount(inverse, xyz[:, k], n) for k in range(dim)], axis=1)
     return Voxels(means / counts[:, None], inverse, counts)
 
 
@@ -117,14 +140,14 @@ def airborne_returns(
     Works on unordered clouds.
     """
     out = np.zeros(len(xyz), dtype=bool)
-    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    r = np.sqrt(xyz[:, 0] ** 2 + xyz[:, 1] ** 2)
     near = np.flatnonzero(r <= max_range)
     if len(near) < 3 or not (intensity[near] <= max_intensity).any():
         return out
     x, y, z = xyz[near, 0], xyz[near, 1], xyz[near, 2]
     rng = np.sqrt(r[near] ** 2 + z**2)
     ring = _rings(np.degrees(np.arctan2(z, r[near])), ring_spacing_deg / 4.0)
-    order = np.lexsort((np.arctan2(y, x), ring))
+    order = np.argsort(ring * 8.0 + np.arctan2(y, x))  # by ring, then azimuth (span 2π < 8)
     ring_s, rng_s = ring[order], rng[order]
     same_prev = np.r_[False, ring_s[1:] == ring_s[:-1]]
     same_next = np.r_[ring_s[1:] == ring_s[:-1], False]

@@ -75,8 +75,8 @@ class RadiusGraph:
         pairs = cKDTree(xyz).query_pairs(radius, output_type="ndarray")
         i, j = pairs[:, 0], pairs[:, 1]
         delta = xyz[i] - xyz[j]
-        bev = np.hypot(delta[:, 0], delta[:, 1])
-        return cls(len(xyz), i, j, np.sqrt(bev**2 + delta[:, 2] ** 2), bev)
+        bev2 = delta[:, 0] ** 2 + delta[:, 1] ** 2
+        return cls(len(xyz), i, j, np.sqrt(bev2 + delta[:, 2] ** 2), np.sqrt(bev2))
 
     def dbscan(self, edges: np.ndarray, weights: np.ndarray, min_samples: float,
                members: np.ndarray | None = None) -> np.ndarray:

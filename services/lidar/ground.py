@@ -22,6 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from services.lidar.cloud import cell_keys
+
 REFINE_SAMPLE = 2000  # points the ground's refit uses at most
 
 
@@ -43,9 +45,7 @@ def envelope(xyz: np.ndarray, cell: float, lowest: bool) -> np.ndarray:
     """Indices of the lowest (or highest) point in each ``cell``-metre bird's-eye cell."""
     if len(xyz) == 0:
         return np.zeros(0, dtype=np.intp)
-    c = np.floor(xyz[:, :2] * (1.0 / cell)).astype(np.int64)
-    c -= c.min(axis=0)
-    key = c[:, 0] * (int(c[:, 1].max()) + 1) + c[:, 1]
+    key = cell_keys(xyz[:, :2], cell)
     order = np.argsort(key)
     k = key[order]
     first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])

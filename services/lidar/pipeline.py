@@ -123,10 +123,11 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
     ground_like &= heights >= -p.hole_depth  # returns from inside a hole are not floor
     with timer.stage("cluster"):
         obstacle = ~ground_like & (heights < p.obstacle_max_height)
-        if ceiling is not None:
-            obstacle &= ceiling.height(pts) < -p.plane_threshold
+        ceiling_heights = None if ceiling is None else ceiling.height(pts)
+        if ceiling_heights is not None:
+            obstacle &= ceiling_heights < -p.plane_threshold
         if p.wall_removal:
-            obstacle &= ~_walls(pts, heights, obstacle, ceiling, p)
+            obstacle &= ~_walls(pts, heights, obstacle, ceiling_heights, p)
         idx = np.flatnonzero(obstacle)
         labels = np.full(len(pts), -1, dtype=np.intp)
         labels[idx] = cluster_points(
@@ -186,18 +187,20 @@ def _split_hanging(pts: np.ndarray, heights: np.ndarray, weights: np.ndarray, la
 
 
 def _walls(pts: np.ndarray, heights: np.ndarray, obstacle: np.ndarray,
-           ceiling: PlaneFit | None, p: LidarParams) -> np.ndarray:
+           ceiling_heights: np.ndarray | None, p: LidarParams) -> np.ndarray:
     """Mask of the obstacle points on walls (structure.py)."""
     solid = (heights >= p.obstacle_min_height) & (heights < p.obstacle_max_height)
-    tall = tall_points(pts, heights, obstacle, solid,
-                       None if ceiling is None else ceiling.height(pts),
-                       all_xyz=pts, cell=p.wall_cell, high=p.wall_high,
-                       min_drop=p.wall_min_drop, beyond=p.wall_beyond,
+    tall = tall_points(pts, heights, obstacle, solid, ceiling_heights, cell=p.wall_cell,
+                       high=p.wall_high, min_drop=p.wall_min_drop, beyond=p.wall_beyond,
                        resolution_deg=p.vertical_resolution_deg)
     walls = fit_walls(column_means(pts[tall, :2], p.wall_cell), band=p.wall_band,
                       min_length=p.wall_min_length, max_gap=p.wall_max_gap, min_points=p.wall_min_points,
                       max_walls=p.wall_max_count, iterations=p.wall_iterations, seed=p.seed)
-    return obstacle & near_walls(pts[:, :2], walls, p.wall_band)
+    out = np.zeros(len(pts), dtype=bool)
+    if walls:
+        idx = np.flatnonzero(obstacle)
+        out[idx] = near_walls(pts[idx, :2], walls, p.wall_band)
+    return out
 
 
 def _plane(fit: PlaneFit | None) -> Plane | None:

@@ -97,7 +97,7 @@ def slope_deg(normals: np.ndarray) -> np.ndarray:
     90° is a level surface (normal straight up) and 0° a vertical one; the steepness of
     the surface, as a ramp angle, is ``90° − slope``.
     """
-    return np.degrees(np.arctan2(normals[:, 2], np.hypot(normals[:, 0], normals[:, 1])))
+    return np.degrees(np.arctan2(normals[:, 2], np.sqrt(normals[:, 0] ** 2 + normals[:, 1] ** 2)))
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from services.lidar.cloud import cell_keys, voxel_downsample
+
 SCORE_SAMPLE = 1500  # points a RANSAC hypothesis is scored on
 AZIMUTH_SECTOR_DEG = 2.0  # directions, for the top ring's coverage
 TOP_COVERAGE = 0.5  # share of the directions the top ring must return in
@@ -46,7 +48,23 @@ class Wall:
     points: int
 
 
-def _fov(xyz: np.ndarray, resolution: float) -> tuple[float | None, float, float]:
+@dataclass(frozen=True)
+class Polar:
+    """Bird's-eye range, elevation and azimuth (radians) of each point seen from the sensor,
+    computed once per scan: the wall tests look them up several times."""
+
+    r: np.ndarray
+    elevation: np.ndarray
+    azimuth: np.ndarray
+
+    @classmethod
+    def of(cls, xyz: np.ndarray) -> Polar:
+        x, y = xyz[:, 0], xyz[:, 1]
+        r = np.sqrt(x * x + y * y)
+        return cls(r, np.arctan2(xyz[:, 2], np.maximum(r, 1e-6)), np.arctan2(y, x))
+
+
+def _fov(polar: Polar, resolution: float) -> tuple[float | None, float, float]:
     """(top, bottom, band) of the scan's elevations in radians; band = one ring spacing.
 
     The top is the highest ring only where that ring returns in most directions
@@ -54,11 +72,10 @@ def _fov(xyz: np.ndarray, resolution: float) -> tuple[float | None, float, float
     returns are just the tallest object's, and it would seem to rise past the view. Then
     ``top`` is None.
     """
-    r = np.hypot(xyz[:, 0], xyz[:, 1])
-    elev = np.arctan2(xyz[:, 2], np.maximum(r, 1e-6))
+    elev = polar.elevation
     band = float(np.radians(resolution))
-    top, bottom = float(np.quantile(elev, 0.999)), float(np.quantile(elev, 0.001))
-    sector = np.floor(np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) / AZIMUTH_SECTOR_DEG)
+    bottom, top = (float(q) for q in np.quantile(elev, [0.001, 0.999]))
+    sector = np.floor(np.degrees(polar.azimuth) / AZIMUTH_SECTOR_DEG)
     sector = (sector - sector.min()).astype(np.int64)
     any_return = np.bincount(sector) > 0
     top_return = np.bincount(sector[elev >= top - band], minlength=len(any_return)) > 0
@@ -66,21 +83,19 @@ def _fov(xyz: np.ndarray, resolution: float) -> tuple[float | None, float, float
     return (top if covered >= TOP_COVERAGE else None), bottom, band
 
 
-def seen_beyond(xyz: np.ndarray, azimuth: np.ndarray, elevation: np.ndarray,
+def seen_beyond(polar: Polar, azimuth: np.ndarray, elevation: np.ndarray,
                 distance: np.ndarray, sector_deg: float = 1.0) -> np.ndarray:
     """For each query (``azimuth``, ``elevation``, ``distance``): does some return of
-    ``xyz`` in the same azimuth sector, below that elevation, lie farther than ``distance``?
+    ``polar`` in the same azimuth sector, below that elevation, lie farther than ``distance``?
 
     One sort of the returns by (sector, elevation) and a running maximum of their range per
     sector answer all queries by binary search."""
     out = np.zeros(len(azimuth), dtype=bool)
     if len(azimuth) == 0:
         return out
-    r = np.hypot(xyz[:, 0], xyz[:, 1])
-    far = r > distance.min()  # nearer returns can answer no query
-    xyz, r = xyz[far], r[far]
-    el = np.arctan2(xyz[:, 2], np.maximum(r, 1e-6))
-    sector = np.floor(np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) / sector_deg)
+    far = np.flatnonzero(polar.r > distance.min())  # nearer returns can answer no query
+    r, el = polar.r[far], polar.elevation[far]
+    sector = np.floor(np.degrees(polar.azimuth[far]) / sector_deg)
     key = sector * 10.0 + el  # elevations lie within ±π/2: sectors never mix
     order = np.argsort(key)
     key_s = key[order]
@@ -95,27 +110,27 @@ def seen_beyond(xyz: np.ndarray, azimuth: np.ndarray, elevation: np.ndarray,
 
 
 def tall_points(xyz: np.ndarray, heights: np.ndarray, candidates: np.ndarray, solid: np.ndarray,
-                ceiling_heights: np.ndarray | None, *, all_xyz: np.ndarray, cell: float,
-                high: float, min_drop: float, beyond: float,
-                resolution_deg: float) -> np.ndarray:
+                ceiling_heights: np.ndarray | None, *, cell: float, high: float, min_drop: float,
+                beyond: float, resolution_deg: float) -> np.ndarray:
     """Mask of the candidate points in bird's-eye cells whose column rises past the view.
 
-    The columns are of the candidates and the ``solid`` points (off the floor: a wall's
-    foot, where local normals call it level ground, still shows where it stands)."""
+    ``xyz`` is the whole scan, the view the test is about. The columns are of the
+    candidates and the ``solid`` points (off the floor: a wall's foot, where local normals
+    call it level ground, still shows where it stands)."""
     out = np.zeros(len(xyz), dtype=bool)
     idx = np.flatnonzero(candidates | solid)
-    if not candidates.any() or len(all_xyz) == 0:
+    if not candidates.any():
         return out
-    top, bottom, band = _fov(all_xyz, resolution_deg)
+    polar = Polar.of(xyz)
+    top, bottom, band = _fov(polar, resolution_deg)
     p = xyz[idx]
-    r = np.hypot(p[:, 0], p[:, 1])
-    elev = np.arctan2(p[:, 2], np.maximum(r, 1e-6))
+    r, elev = polar.r[idx], polar.elevation[idx]
     reach = heights[idx] >= high
     if top is not None:
         reach |= elev >= top - band
     if ceiling_heights is not None:
         reach |= ceiling_heights[idx] >= -0.3
-    inv = _cells(p[:, :2], cell)[0]
+    inv = voxel_downsample(p[:, :2], cell).inverse
     n = int(inv.max()) + 1
     z_top = np.full(n, -np.inf)
     np.maximum.at(z_top, inv[reach], p[reach, 2])
@@ -129,30 +144,17 @@ def tall_points(xyz: np.ndarray, heights: np.ndarray, candidates: np.ndarray, so
     low = np.full(n, np.inf)
     np.minimum.at(low, inv, elev)
     az = np.zeros(n)
-    az[inv] = np.arctan2(p[:, 1], p[:, 0])
+    az[inv] = polar.azimuth[idx]
     tall = np.isfinite(z_top) & (z_top - z_low >= need)
-    tall[tall] = ~seen_beyond(all_xyz, az[tall], low[tall], r_cell[tall] + beyond)
+    tall[tall] = ~seen_beyond(polar, az[tall], low[tall], r_cell[tall] + beyond)
     out[idx[tall[inv]]] = True
     return out & candidates
-
-
-def _cells(xy: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray]:
-    """(key per point, 0…K-1; K × 2 mean of each ``cell``-metre bird's-eye cell)."""
-    keys = np.floor(xy / cell).astype(np.int64)
-    keys -= keys.min(axis=0)
-    _, inv = np.unique(keys[:, 0] * (int(keys[:, 1].max()) + 1) + keys[:, 1], return_inverse=True)
-    n = int(inv.max()) + 1
-    count = np.bincount(inv, minlength=n)
-    means = np.stack([np.bincount(inv, xy[:, k], n) for k in range(2)], axis=1) / count[:, None]
-    return inv, means
 
 
 def column_means(xy: np.ndarray, cell: float) -> np.ndarray:
     """One bird's-eye point per occupied ``cell`` (the mean of its points): a wall's column of
     returns counts once, so the line fit costs cells, not returns."""
-    if len(xy) == 0:
-        return np.zeros((0, 2))
-    return _cells(xy, cell)[1]
+    return voxel_downsample(xy, cell).points
 
 
 def _runs(t: np.ndarray, max_gap: float, min_length: float) -> list[tuple[float, float]]:
@@ -237,10 +239,8 @@ def hanging_points(heights: np.ndarray, xy: np.ndarray, labels: np.ndarray, *, m
     idx = np.flatnonzero(ok & (top[np.maximum(labels, 0)] >= min_height))
     if len(idx) == 0:
         return out
-    keys = np.floor(xy[idx] / cell).astype(np.int64)
-    keys -= keys.min(axis=0)
-    col = (labels[idx].astype(np.int64) * (int(keys[:, 0].max()) + 1) + keys[:, 0]) \
-        * (int(keys[:, 1].max()) + 1) + keys[:, 1]
+    keys = cell_keys(xy[idx], cell)
+    col = labels[idx].astype(np.int64) * (int(keys.max()) + 1) + keys
     order = np.lexsort((heights[idx], col))
     h, c = heights[idx][order], col[order]
     first = np.r_[True, c[1:] != c[:-1]]

@@ -94,8 +94,8 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         picked = subsample(len(keep), p.max_points, p.seed)
         if picked is not None:
             keep = keep[picked]
-        keep = keep[~_airborne(np.asarray(points), keep, p)]
         raw = xyz[keep].astype(np.float64)
+        raw = raw[~_airborne(raw, np.asarray(points), keep, p)]
         vox = voxel_downsample(raw, p.voxel_size)
     if len(raw) < 3:
         return _empty(spec, n_input, n_roi, len(raw), "fewer than 3 finite points in the region",
@@ -154,13 +154,12 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
                        len(raw), "", timer.ms)
 
 
-def _airborne(points: np.ndarray, keep: np.ndarray, p: LidarParams) -> np.ndarray:
-    """Which of the kept points are smoke or dust returns (``cloud.airborne_returns``); none
-    without an intensity column or with ``dust_filter`` off."""
+def _airborne(raw: np.ndarray, points: np.ndarray, keep: np.ndarray, p: LidarParams) -> np.ndarray:
+    """Which of the kept points ``raw`` (``points[keep]``) are smoke or dust returns
+    (``cloud.airborne_returns``); none without an intensity column or with ``dust_filter`` off."""
     if not p.dust_filter or points.shape[1] < 4 or len(keep) == 0:
         return np.zeros(len(keep), dtype=bool)
-    return airborne_returns(points[keep, :3].astype(np.float64),
-                            np.nan_to_num(points[keep, 3].astype(np.float64), nan=1.0),
+    return airborne_returns(raw, np.nan_to_num(points[keep, 3].astype(np.float64), nan=1.0),
                             max_range=p.dust_max_range, max_intensity=p.dust_max_intensity,
                             ring_spacing_deg=p.vertical_resolution_deg,
                             range_jump=p.dust_range_jump)

@@ -157,16 +157,18 @@ def column_means(xy: np.ndarray, cell: float) -> np.ndarray:
     return voxel_downsample(xy, cell).points
 
 
-def _runs(t: np.ndarray, max_gap: float, min_length: float) -> list[tuple[float, float]]:
-    """Runs of sorted positions ``t`` without a gap over ``max_gap``, at least ``min_length``."""
+def _runs(t: np.ndarray, max_gap: float, min_length: float) -> list[tuple[float, float, int]]:
+    """(start, end, count) of the runs of positions ``t`` without a gap over ``max_gap``
+    that are at least ``min_length`` long."""
     if len(t) == 0:
         return []
     t = np.sort(t)
     cut = np.flatnonzero(np.diff(t) > max_gap)
     starts = np.r_[0, cut + 1]
     ends = np.r_[cut, len(t) - 1]
-    return [(float(t[s]), float(t[e])) for s, e in zip(starts, ends, strict=True)
-            if t[e] - t[s] >= min_length]
+    long = t[ends] - t[starts] >= min_length
+    return [(float(t[s]), float(t[e]), int(e - s + 1))
+            for s, e in zip(starts[long], ends[long], strict=True)]
 
 
 def fit_walls(xy: np.ndarray, *, band: float, min_length: float, max_gap: float,
@@ -201,8 +203,7 @@ def fit_walls(xy: np.ndarray, *, band: float, min_length: float, max_gap: float,
         normal1 = np.array([-direction[1], direction[0]])
         inl = np.abs((pts - centre) @ normal1) <= band
         t = (pts[inl] - centre) @ direction
-        for lo, hi in _runs(t, max_gap, min_length):
-            count = int(((t >= lo) & (t <= hi)).sum())
+        for lo, hi, count in _runs(t, max_gap, min_length):
             if count >= min_points:
                 walls.append(Wall(centre + lo * direction, centre + hi * direction, count))
         pool[left[inl]] = False

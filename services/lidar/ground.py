@@ -25,6 +25,7 @@ from scipy import ndimage
 from services.lidar.cloud import cell_keys
 
 REFINE_SAMPLE = 2000  # points the ground's refit uses at most
+SCORE_SAMPLE = 1000  # points a RANSAC hypothesis is scored on
 
 
 @dataclass(frozen=True)
@@ -59,8 +60,8 @@ def envelope(xyz: np.ndarray, cell: float, lowest: bool) -> np.ndarray:
 def _lstsq_plane(xyz: np.ndarray) -> tuple[np.ndarray, float]:
     """Total-least-squares plane through points: normal = least principal axis, n_z ≥ 0."""
     c = xyz.mean(axis=0)
-    _, _, vt = np.linalg.svd(xyz - c, full_matrices=False)
-    n = vt[2]
+    centred = xyz - c
+    n = np.linalg.eigh(centred.T @ centred)[1][:, 0]  # the 3×3 scatter: no SVD of an N×3
     if n[2] < 0:
         n = -n
     return n, float(-n @ c)
@@ -101,7 +102,9 @@ def fit_plane(
     if not ok.any():
         return None
     normals, ds = normals[ok], ds[ok]
-    best = int(np.argmax((np.abs(xyz @ normals.T + ds) < threshold).sum(axis=0)))
+    # hypotheses are scored on a random sample: the best one's count is what the sample shows
+    sample = xyz if n_pts <= SCORE_SAMPLE else xyz[rng.choice(n_pts, SCORE_SAMPLE, replace=False)]
+    best = int(np.argmax(np.count_nonzero(np.abs(sample @ normals.T + ds) < threshold, axis=0)))
     n, d = normals[best], float(ds[best])
     inliers = np.abs(xyz @ n + d) < threshold
     for _ in range(3):

@@ -211,17 +211,18 @@ def fit_walls(xy: np.ndarray, *, band: float, min_length: float, max_gap: float,
 
 
 def near_walls(xy: np.ndarray, walls: list[Wall], band: float) -> np.ndarray:
-    """Mask of the points within ``band`` of some wall's run."""
-    out = np.zeros(len(xy), dtype=bool)
-    for w in walls:
-        d = w.b - w.a
-        length = float(np.hypot(*d))
-        u = d / length
-        rel = xy - w.a
-        t = rel @ u
-        off = np.abs(rel @ np.array([-u[1], u[0]]))
-        out |= (off <= band) & (t >= -band) & (t <= length + band)
-    return out
+    """Mask of the points within ``band`` of some wall's run (all walls at once, walls × points)."""
+    if not walls or len(xy) == 0:
+        return np.zeros(len(xy), dtype=bool)
+    a = np.array([w.a for w in walls])
+    d = np.array([w.b for w in walls]) - a
+    length = np.sqrt((d**2).sum(axis=1))
+    u = d / length[:, None]
+    normal = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    t = u @ xy.T - (u * a).sum(axis=1)[:, None]
+    off = np.abs(normal @ xy.T - (normal * a).sum(axis=1)[:, None])
+    near = (off <= band) & (t >= -band) & (t <= (length + band)[:, None])
+    return np.logical_or.reduce(near, axis=0)
 
 
 def hanging_points(heights: np.ndarray, xy: np.ndarray, labels: np.ndarray, *, min_height: float,

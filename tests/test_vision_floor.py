@@ -9,11 +9,15 @@ import numpy as np
 import pytest
 
 from common.data import data_root
+from common.messages import FloorObstacle
 from services.vision.floor import (
     FloorConfig,
     FloorPlane,
+    FloorResult,
     FloorTruth,
     assess_floor,
+    expected_floor,
+    free_ahead,
     lidar_floor_mask,
     score_floor,
 )
@@ -175,3 +179,113 @@ def test_dark_frame_without_lidar_says_why() -> None:
     assert "no usable floor source" in result.reason
     m = cv2.cvtColor(np.zeros((10, 10), np.uint8), cv2.COLOR_GRAY2BGR)
     assert not assess_floor(m).accessible
+
+
+# --- the floor plane: prior, vanishing point, the way ahead ------------------------------
+
+# A camera 0.5 m above a level floor, pitched 10° down, fx = fy = 320 on 640×480.
+PITCH = np.radians(10.0)
+K_SIM = np.array([[320.0, 0, 319.5], [0, 320.0, 239.5], [0, 0, 1]])
+PLANE = FloorPlane.make((0.0, -np.cos(PITCH), -np.sin(PITCH)), 0.5, K_SIM)
+
+
+def floor_row(distance: float) -> float:
+    """Image row (full frame) of the floor ``distance`` m ahead of the camera."""
+    return 239.5 + 320.0 * np.tan(np.arctan2(0.5, distance) - PITCH)
+
+
+def test_prior_is_the_floor_below_the_horizon_within_range() -> None:
+    c = FloorConfig(max_range_m=10.0)
+    prior = PLANE.prior((640, 480), c) > 0
+    assert prior.shape == (240, 320)
+    horizon = 239.5 - 320.0 * np.tan(PITCH)  # ≈ 183
+    rows = np.flatnonzero(prior[:, 160])
+    assert rows.max() == 239  # the near floor is in
+    # the topmost prior row looks at the floor about 10 m away, below the horizon
+    assert abs((rows.min() + 0.5) * 2 - 0.5 - floor_row(10.0)) <= 2.5
+    assert rows.min() * 2 > horizon
+    assert not prior[: int(horizon / 2)].any()
+
+
+def test_vanishing_point_is_on_the_horizon_above_the_apex() -> None:
+    floor = np.zeros((240, 320), np.uint8)
+    cv2.fillPoly(floor, [np.array([(0, 239), (319, 239), (200, 110), (190, 110)])], 255)
+    u, v = PLANE.vanishing(floor, (640, 480)) or (0.0, 0.0)
+    assert abs(u - 195) <= 1  # the apex's column
+    assert abs((v + 0.5) * 2 - 0.5 - (239.5 - 320.0 * np.tan(PITCH))) < 1e-6
+
+
+def test_free_ahead_follows_the_strip_in_front_of_the_robot() -> None:
+    c = FloorConfig()
+    strip = PLANE.strip((640, 480), c)
+    full = np.full((240, 320), 255, np.uint8)
+    assert free_ahead(full, strip) == pytest.approx(c.ahead_m + c.robot_width_m / 2)
+    blocked = full.copy()
+    y = int(floor_row(1.2) / 2)
+    blocked[y - 4 : y, 150:170] = 0  # something 1.2 m ahead, inside the robot's width
+    assert free_ahead(blocked, strip) == pytest.approx(1.1, abs=0.15)
+    aside = full.copy()
+    aside[y - 4 : y, 0:60] = 0  # far to the left of the way ahead: not in the way
+    assert free_ahead(aside, strip) == pytest.approx(c.ahead_m + c.robot_width_m / 2)
+    high = FloorPlane.make((0.0, -1.0, 0.0), 5.0, K_SIM)  # floor seen only from ~6 m on
+    assert free_ahead(full, high.strip((640, 480), c)) is None
+
+
+# --- the expected floor: the walls' lines to the vanishing point -------------------------
+
+VP = (160.0, 90.0)
+
+
+def corridor_mask() -> np.ndarray:
+    """Working-resolution floor of a corridor: its sides run to VP and leave the frame."""
+    floor = np.zeros((240, 320), np.uint8)
+    cv2.fillPoly(floor, [np.array([(0, 239), (0, 180), (150, 96), (170, 96), (319, 180), (319, 239)])],
+                 255)
+    return floor
+
+
+def test_expected_floor_holds_an_obstacle_along_a_wall_but_not_a_doorway() -> None:
+    floor = corridor_mask()
+    # a box along the right wall: the floor's boundary runs along its inner face
+    box = np.array([(250, 140), (290, 163), (280, 175), (240, 152)])
+    cv2.fillPoly(floor, [box], 0)
+    # a doorway on the left: floor reaching out beyond the wall's line
+    cv2.fillPoly(floor, [np.array([(30, 160), (60, 143), (45, 125), (15, 142)])], 255)
+    extent = expected_floor(floor, FloorConfig(), VP) > 0
+    inside = np.zeros_like(floor)
+    cv2.fillPoly(inside, [box], 255)
+    assert extent[inside > 0].mean() > 0.9  # the box is where the floor would be
+    door = np.zeros_like(floor)
+    cv2.fillPoly(door, [np.array([(30, 160), (60, 143), (45, 125), (15, 142)])], 255)
+    beyond = (door > 0) & (floor > 0)
+    wall_beside = np.zeros_like(floor, dtype=bool)
+    wall_beside[118:132, 40:70] = True  # wall above the doorway's floor
+    assert not (extent & wall_beside & (floor == 0)).any()
+    assert beyond.any()
+    # the convex hull alone (no vanishing point) spans the wall beside the doorway
+    hull = expected_floor(floor, FloorConfig()) > 0
+    assert (hull & wall_beside & (floor == 0)).any()
+
+
+# --- scoring -------------------------------------------------------------------------------
+
+
+def result_with(*boxes: tuple[float, float, float, float]) -> FloorResult:
+    obs = [FloorObstacle(box=b, top=(b[0], b[1])) for b in boxes]
+    return FloorResult(True, 1.0, 0.5, "triangle", np.zeros((0, 2)), obs, "image", "",
+                       np.zeros((240, 320), np.uint8))
+
+
+def test_score_counts_ignored_objects_as_neither_found_nor_false(monkeypatch: pytest.MonkeyPatch
+                                                                ) -> None:
+    import services.vision.floor as floor_mod
+
+    found, person, wall = (100, 100, 200, 200), (300, 100, 340, 260), (500, 0, 639, 300)
+    monkeypatch.setattr(floor_mod, "assess_floor",
+                        lambda *a, **k: result_with(found, person, wall, found))
+    truth = FloorTruth(True, obstacles=[(105, 95, 210, 205), (10, 300, 60, 350)], heights=[0.5, None],
+                       ignore=[(295, 90, 345, 270)])
+    score = floor_mod.score_floor([(np.zeros((480, 640, 3), np.uint8), truth)])
+    assert score.obstacles == 2 and score.found == 1  # one to one: the duplicate is false
+    assert score.reported == 4 and score.ignored == 1 and score.false == 2
+    assert score.obstacle_recall == 0.5 and score.obstacle_precision == pytest.approx(1 / 3)

@@ -1,56 +1,141 @@
 """``sarbot eval floor``: the floor assessment scored on the synthetic site's ground truth.
 
 For every ``--stride``-th frame of a scene, the camera image goes through
-:func:`services.vision.floor.assess_floor` (image only, as a robot without a LiDAR plane
-would) and is compared with what the simulator knows: whether the floor ahead is
-accessible (the robot can drive ``floor_ahead_m`` straight on), the floor pixels
-(segmentation IoU), and the obstacles standing on an accessible floor (box IoU ≥ 0.3).
+:func:`services.vision.floor.assess_floor` with the floor plane a LiDAR ground fit gives
+(the LiDAR's mounting height through the calibration; ``--no-plane``: image only) and is
+compared with what the simulator knows:
+
+- **accessible**: the robot can drive ``floor_ahead_m`` (2 m) straight on (the site's
+  reachability grid, robot width included);
+- **floor IoU**: the floor pixels of the render against the assessment's floor mask;
+- **obstacles** (frames whose floor is accessible): an obstacle, debris pile or rubble is
+  scored when it is visible (at least 0.2 % of the frame's pixels, occlusion included)
+  and stands on the floor in view (its pixels meet visible floor pixels directly below
+  them along at least 3 render columns). People, collapsed-ceiling slabs and obstacles
+  too small or not standing on visible floor are *ignored*: a detection on them (box IoU
+  ≥ 0.3, or at least half of it inside their box) is neither found nor false. A detection
+  is found when its box has IoU ≥ 0.3 with a scored obstacle's pixel box (one to one);
+- **height**: for found obstacles whose top is inside the frame, the height in metres
+  against the obstacle's true top above the floor.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from collections.abc import Iterable, Iterator
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
-from services.vision.floor import FloorTruth, assess_floor, score_floor
+from common.messages import Box2D
+from services.vision.floor import FloorConfig, FloorPlane, FloorTruth, score_floor
 
-
-def _mask_iou(pred: np.ndarray, truth: np.ndarray) -> float:
-    pred = cv2.resize(pred.astype(np.uint8), (truth.shape[1], truth.shape[0]),
-                      interpolation=cv2.INTER_NEAREST).astype(bool)
-    union = np.logical_or(pred, truth).sum()
-    return float(np.logical_and(pred, truth).sum() / union) if union else 1.0
-
-
-def evaluate(scene_name: str, variant: str | None, stride: int) -> dict[str, Any]:
+if TYPE_CHECKING:
     from services.sim.render import Simulator
-    from services.sim.scene import load_scene
 
-    sim = Simulator(load_scene(scene_name, variant))
-    samples: list[tuple[np.ndarray, FloorTruth]] = []
-    ious = []
+#: A scored obstacle covers at least this share of the frame's pixels.
+MIN_PIXEL_FRACTION = 0.002
+#: ... and meets visible floor right below it along at least this many render columns.
+MIN_CONTACT_COLUMNS = 3
+#: "Right below": within this many render rows.
+CONTACT_ROWS = 2
+
+TRUTH_DEFINITION = (
+    "an obstacle/debris/rubble counts when it covers >= 0.2 % of the frame and meets "
+    "visible floor right below it along >= 3 render columns; people, ceiling slabs and "
+    "smaller or floating obstacles are ignored (a detection on them is neither found nor "
+    "false); found = box IoU >= 0.3, one to one; heights only where the top is in view")
+
+
+def site_plane(sim: Simulator) -> FloorPlane:
+    """The floor in the camera frame as the LiDAR sees it: ``z = −height`` in its frame."""
+    return FloorPlane.from_lidar((0.0, 0.0, 1.0), sim.scene.sensors.lidar3d.height,
+                                 sim.calibration())
+
+
+def frame_truth(owner: np.ndarray, objects: Iterable[tuple[str, str, int]], size: tuple[int, int],
+                accessible: bool, tops: dict[str, float]) -> FloorTruth:
+    """A frame's floor pixels and obstacles from the owner of every rendered pixel.
+
+    ``objects`` are (id, category, owner index); ``size`` is the camera's (width, height),
+    of which ``owner`` is a downscaled render.
+    """
+    from services.sim.world import FLOOR
+
+    width, height = size
+    sx, sy = width / owner.shape[1], height / owner.shape[0]
+    floor = owner == FLOOR
+    below = np.zeros_like(floor)
+    for k in range(1, CONTACT_ROWS + 1):
+        below[:-k] |= floor[k:]
+    min_pixels = MIN_PIXEL_FRACTION * owner.size
+    scored: list[Box2D] = []
+    heights: list[float | None] = []
+    ignore: list[Box2D] = []
+    for ident, category, index in objects:
+        mask = owner == index
+        if not mask.any():
+            continue
+        rows, cols = np.nonzero(mask)
+        box = (float(cols.min() * sx), float(rows.min() * sy),
+               float((cols.max() + 1) * sx - 1), float((rows.max() + 1) * sy - 1))
+        contact = int((mask & below).any(axis=0).sum())
+        if (category in ("obstacle", "debris") and mask.sum() >= min_pixels
+                and contact >= MIN_CONTACT_COLUMNS):
+            scored.append(box)
+            heights.append(tops.get(ident) if rows.min() > 0 else None)
+        else:
+            ignore.append(box)
+    floor_px = cv2.resize(floor.astype(np.uint8), (width, height),
+                          interpolation=cv2.INTER_NEAREST).astype(bool)
+    return FloorTruth(accessible=accessible, obstacles=scored, heights=heights, ignore=ignore,
+                      floor=floor_px)
+
+
+def samples(sim: Simulator, stride: int) -> Iterator[tuple[np.ndarray, FloorTruth]]:
+    """(decoded camera frame, its truth) for every ``stride``-th frame."""
+    tops = {o.id: o.top_height for o in sim.ground_truth().obstacles}
+    objects = [(o.id, o.category, o.owner) for o in sim.world.objects]
+    size = (sim.camera.cfg.width, sim.camera.cfg.height)
     for i in range(0, sim.n_frames, stride):
         frame = sim.frame(i)
         image = cv2.imdecode(np.frombuffer(frame.image.data, np.uint8), cv2.IMREAD_COLOR)
         if image is None:
             raise RuntimeError(f"frame {i}: the simulator's JPEG does not decode")
-        boxes = [o.image_box for o in frame.truth.obstacles if o.image_box is not None]
-        samples.append((image, FloorTruth(accessible=frame.truth.floor_ahead_accessible,
-                                          obstacles=boxes)))
-        ious.append(_mask_iou(assess_floor(image).mask > 0, sim.floor_mask(i)))
-    score = score_floor(samples)
-    truth_accessible = sum(t.accessible for _, t in samples)
+        _, owner, _ = sim.render_camera(i)
+        yield image, frame_truth(owner, objects, size, frame.truth.floor_ahead_accessible, tops)
+
+
+def evaluate(scene_name: str, variant: str | None, stride: int, plane: bool = True,
+             config: FloorConfig | None = None) -> dict[str, Any]:
+    from services.sim.render import Simulator
+    from services.sim.scene import load_scene
+
+    sim = Simulator(load_scene(scene_name, variant))
+    truths: list[FloorTruth] = []
+
+    def kept() -> Iterator[tuple[np.ndarray, FloorTruth]]:
+        for image, truth in samples(sim, stride):
+            truths.append(truth)
+            yield image, truth
+
+    score = score_floor(kept(), config, plane=site_plane(sim) if plane else None)
+    errors = np.asarray(score.height_errors)
     return {
         "scene": scene_name, "variant": variant or sim.scene.variant, "frames": score.frames,
-        "accessible_frames": truth_accessible,
+        "plane": plane, "accessible_frames": sum(t.accessible for t in truths),
         "accessibility_accuracy": score.accuracy,
-        "floor_iou_median": float(np.median(ious)) if ious else 0.0,
+        "floor_iou_median": float(np.median(score.ious)) if score.ious else 0.0,
         "obstacles": score.obstacles, "obstacle_recall": score.obstacle_recall,
-        "obstacle_precision": score.obstacle_precision,
+        "obstacle_precision": score.obstacle_precision, "detections": score.reported,
+        "false_detections": score.false, "ignored_detections": score.ignored,
+        "heights": len(errors),
+        "height_error_median_m": float(np.median(errors)) if len(errors) else None,
+        "height_error_p90_m": float(np.percentile(errors, 90)) if len(errors) else None,
+        "floor_ms_median": float(np.median(score.ms)) if score.ms else 0.0,
+        "truth": TRUTH_DEFINITION,
     }
 
 
@@ -60,16 +145,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("scene", nargs="?", default="default", help="scene YAML (default: the default scene)")
     p.add_argument("--variant", choices=["day", "night", "smoke"])
     p.add_argument("--stride", type=int, default=5, help="score every N-th frame")
+    p.add_argument("--no-plane", action="store_true",
+                   help="image only: no floor plane (no prior, no way-ahead check, no heights)")
     p.add_argument("--json", action="store_true")
     args = p.parse_args(argv)
-    result = evaluate(args.scene, args.variant, max(1, args.stride))
+    r = evaluate(args.scene, args.variant, max(1, args.stride), plane=not args.no_plane)
     if args.json:
-        print(json.dumps(result, indent=2))
+        print(json.dumps(r, indent=2))
         return 0
-    print(f"floor assessment on {result['scene']} ({result['variant']}), {result['frames']} frames "
-          f"({result['accessible_frames']} with an accessible floor ahead)")
-    print(f"  accessible / not accessible accuracy  {result['accessibility_accuracy']:.2f}")
-    print(f"  floor segmentation IoU (median)       {result['floor_iou_median']:.2f}")
-    print(f"  obstacles on accessible floors        {result['obstacles']}: recall "
-          f"{result['obstacle_recall']:.2f}, precision {result['obstacle_precision']:.2f}")
+    print(f"floor assessment on {r['scene']} ({r['variant']}), {r['frames']} frames "
+          f"({r['accessible_frames']} with an accessible floor ahead), "
+          f"{'with the LiDAR floor plane' if r['plane'] else 'image only'}")
+    print(f"  accessible / not accessible accuracy  {r['accessibility_accuracy']:.2f}")
+    print(f"  floor segmentation IoU (median)       {r['floor_iou_median']:.2f}")
+    print(f"  obstacles on accessible floors        {r['obstacles']}: recall "
+          f"{r['obstacle_recall']:.2f}, precision {r['obstacle_precision']:.2f} "
+          f"({r['detections']} detections: {r['false_detections']} false, "
+          f"{r['ignored_detections']} on ignored objects)")
+    if r["heights"]:
+        print(f"  obstacle height error                 median {r['height_error_median_m']:.2f} m, "
+              f"p90 {r['height_error_p90_m']:.2f} m ({r['heights']} found with the top in view)")
+    print(f"  floor assessment per frame            {r['floor_ms_median']:.1f} ms (median)")
+    print(f"  truth: {r['truth']}")
     return 0

@@ -368,6 +368,11 @@ class Cluster(Model):
     height: float = Field(ge=0)
     closest_point: Vec3 = Field(description="point of the cluster closest to its centroid")
     range: float = Field(ge=0, description="distance from the sensor to closest_point")
+    height_profile: tuple[float, ...] = Field(
+        default=(), max_length=64,
+        description="highest return above the ground in equal slices along the oriented box's length "
+                    "(ordered in the obb_yaw direction); 0 where a slice has none; empty if not computed",
+    )
 
 
 HazardKind = Literal["low_clearance", "collapsed_ceiling", "hole", "steep_slope"]

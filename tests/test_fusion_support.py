@@ -15,6 +15,7 @@ from common.messages import (
     ImageQuality,
     LaserScan,
 )
+from services.lidar.synthetic import Box
 
 W, H, F = 640, 480, 400.0
 #: Optical camera axes from base (x forward, y left, z up): x right, y down, z forward.
@@ -39,7 +40,8 @@ def calibration(cam_height: float = 0.0, lidar2d_offset: tuple[float, float, flo
 
 
 def cluster(x: float, y: float, size: tuple[float, float, float] = (0.5, 0.4, 1.7), z0: float = -0.5,
-            n: int = 200, cid: int = 0, yaw: float = 0.0, height: float | None = None) -> Cluster:
+            n: int = 200, cid: int = 0, yaw: float = 0.0, height: float | None = None,
+            profile: tuple[float, ...] = ()) -> Cluster:
     """A cluster standing on a floor at z = ``z0`` (base frame) centred at (x, y)."""
     l, w, h = size
     zc = z0 + h / 2
@@ -49,8 +51,27 @@ def cluster(x: float, y: float, size: tuple[float, float, float] = (0.5, 0.4, 1.
         id=cid, n_points=n, centroid=centre, center=centre,
         aabb_min=(x - l / 2, y - w / 2, z0), aabb_max=(x + l / 2, y + w / 2, z0 + h),
         obb_center=centre, obb_size=size, obb_yaw=yaw, height=h if height is None else height,
-        closest_point=closest, range=float(np.linalg.norm(closest)),
+        closest_point=closest, range=float(np.linalg.norm(closest)), height_profile=profile,
     )
+
+
+Part = tuple[float, float, float]  # length, top above the floor, depth (m)
+#: A person lying on the side, head first: head, shoulders, waist, hips, legs.
+SIDE_LYING: list[Part] = [(0.22, 0.24, 0.2), (0.45, 0.45, 0.3), (0.25, 0.31, 0.26), (0.28, 0.38, 0.3),
+                          (0.55, 0.24, 0.24)]
+#: A person lying on the back: head, chest, hips, legs.
+BACK_LYING: list[Part] = [(0.22, 0.21, 0.18), (0.6, 0.24, 0.5), (0.3, 0.22, 0.36), (0.63, 0.19, 0.32)]
+LOCKER: list[Part] = [(1.8, 0.5, 0.45)]  # knocked over
+
+
+def lying(x0: float, parts: list[Part], y: float = 1.0, floor: float = -0.5) -> list[Box]:
+    """Boxes (for :mod:`services.lidar.synthetic`) on the floor one after another along x
+    from ``x0``, centred on ``y``: an object lying there, seen obliquely from the origin."""
+    out = []
+    for length, top, depth in parts:
+        out.append(Box((x0, y - depth / 2, floor), (x0 + length, y + depth / 2, floor + top)))
+        x0 += length
+    return out
 
 
 def image_box(calib: Calibration, c: Cluster, grow: float = 0.0) -> tuple[float, float, float, float]:

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 
 from common.messages import Cluster
-from services.lidar.boxes import complete_rects
+from services.lidar.boxes import PROFILE_SLICES, complete_rects, height_profiles
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
 from services.lidar.synthetic import Box, Scene, scan
+from tests.test_fusion_support import LOCKER, SIDE_LYING, Part, lying
 
 P = LidarParams(roi_x_min=-40.0)
 
@@ -89,3 +90,27 @@ def test_completion_extends_only_away_from_the_sensor() -> None:
     assert new_hi[1] == pytest.approx([10.0 + p.vehicle_length, 0.8])  # end face: length goes back
     assert new_lo[1][1] == -0.8
     assert (new_lo[2] == lo[2]).all() and (new_hi[2] == hi[2]).all()
+
+
+def test_height_profile_takes_the_highest_point_of_each_slice_along_the_length() -> None:
+    # two runs: a staircase 0.2 / 0.5 / 0.3 m along 0..3 m, and one with an empty middle slice
+    along = np.array([0.0, 0.5, 1.2, 1.8, 2.9, 3.0, 0.0, 0.1, 2.0])
+    heights = np.array([0.2, 0.1, 0.5, 0.4, 0.3, 0.25, 0.3, 0.2, 0.35])
+    run = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1])
+    prof = height_profiles(along, np.array([0.0, 0.0]), np.array([3.0, 2.0]), heights, run, slices=3)
+    np.testing.assert_allclose(prof, [[0.2, 0.5, 0.3], [0.3, 0.0, 0.35]])
+
+
+@pytest.mark.parametrize("x0", [2.5, 3.5])
+def test_a_box_has_a_flat_profile_a_body_on_its_side_does_not(x0: float) -> None:
+    def profile(parts: list[Part]) -> np.ndarray:
+        clusters = process(scan(Scene(boxes=lying(x0, parts)), azimuths=2048), P).clusters
+        c = _nearest(clusters, (x0 + 0.9, 1.0))
+        assert len(c.height_profile) == PROFILE_SLICES
+        assert max(c.height_profile) == pytest.approx(c.height)
+        return np.array(c.height_profile)
+
+    box = profile(LOCKER)
+    assert (box > 0).all() and np.ptp(box) < 0.05  # the same top all along (the ring that cuts it)
+    body = profile(SIDE_LYING)
+    assert np.ptp(body[body > 0]) > 0.15  # shoulders and hips stand out of head, waist and legs

@@ -8,9 +8,12 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from common.codec import decode, encode
 from common.messages import (
     KINDS,
     Calibration,
+    Cluster,
+    Clusters,
     Header,
     LaserScan,
     Odometry,
@@ -71,3 +74,17 @@ def test_calibration_hfov_from_intrinsics() -> None:
     cal = Calibration(header=Header(stamp=0), image_width=640, image_height=480, K=k,
                       P=np.hstack([k, np.zeros((3, 1))]), T_cam_lidar3d=np.eye(4))
     assert cal.hfov() == pytest.approx(2 * np.arctan(320 / 500))
+
+
+def test_cluster_height_profile_is_additive() -> None:
+    fields = {"id": 0, "n_points": 12, "centroid": (4.0, 0.0, -0.3), "center": (4.0, 0.0, -0.3),
+              "aabb_min": (3.1, -0.2, -0.5), "aabb_max": (4.9, 0.2, 0.0), "obb_center": (4.0, 0.0, -0.25),
+              "obb_size": (1.8, 0.4, 0.5), "obb_yaw": 0.0, "height": 0.5, "closest_point": (3.1, 0.0, -0.3),
+              "range": 3.1}
+    old = Cluster.model_validate_json(json.dumps(fields))  # a payload from before the profile
+    assert old.height_profile == ()
+    new = Cluster(**fields, height_profile=(0.5, 0.48, 0.0, 0.5))
+    back = decode(encode(Clusters(header=Header(stamp=1.0), clusters=[new])), Clusters).clusters[0]
+    assert back.height_profile == (0.5, 0.48, 0.0, 0.5)
+    with pytest.raises(ValidationError):
+        Cluster(**fields, height_profile=(float("nan"),))

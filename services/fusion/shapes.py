@@ -18,6 +18,13 @@ are flat clusters (thinner than ``min_thickness``) that line up into a long wall
 never a person.
 The person ranges come from :class:`FusionParams` (standing, lying); vehicle and cyclist
 ranges are road-user sizes (KITTI's classes), used for labelling and the KITTI evaluation.
+
+Size alone cannot tell a knocked-over locker from a person lying on the side: both are
+~1.8 m long and ~0.45 m high. The cluster's height profile (:attr:`Cluster.height_profile`,
+the highest return in equal slices along its length) can: a box has the same top all
+along (or the ring that cuts it does), a body's top rises and falls (head, shoulder,
+waist, hip, legs). A lying-size cluster higher than a body on its back with a flat top is
+a box (:func:`box_likeness`); clusters without a profile are classed by size alone.
 """
 
 from __future__ import annotations
@@ -34,6 +41,12 @@ from services.fusion.params import FusionParams
 
 MARGIN = 0.15  # m of soft boundary on every range
 MIN_FIT = 0.5  # a class fitting worse than this is no label: the cluster is an obstacle
+# A body on its back is no higher than its chest (~0.25 m); a lying cluster whose top is
+# higher must be a body on its side, whose top rises and falls along it (head, shoulder,
+# waist, hip, legs): the same top all along it is a box's (a knocked-over locker, a crate).
+BACK_MAX_HEIGHT = (0.28, 0.36)  # m: flatness counts fully above the second, not below the first
+FLAT_TOLERANCE = 0.08  # m: a profile slice this close to the top is part of a flat top
+FLAT_SHARE = (0.55, 0.8)  # share of slices at the top: a body's below the first, a box's above the second
 
 Range = tuple[float, float]
 
@@ -74,6 +87,40 @@ def _soft(values: np.ndarray, rng: Range) -> np.ndarray:
     return np.clip(1.0 - np.maximum(gap, 0.0) / MARGIN, 0.0, 1.0)
 
 
+def _ramp(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """0 at or below ``lo``, 1 at or above ``hi``, linear between."""
+    return np.clip((x - lo) / (hi - lo), 0.0, 1.0)
+
+
+def profiles(clusters: Sequence[Cluster]) -> np.ndarray:
+    """N×S height profiles (:attr:`Cluster.height_profile`), shorter ones padded with empty
+    slices (0); S is 0 when no cluster carries one."""
+    width = max((len(c.height_profile) for c in clusters), default=0)
+    out = np.zeros((len(clusters), width))
+    for i, c in enumerate(clusters):
+        out[i, :len(c.height_profile)] = c.height_profile
+    return out
+
+
+def top_flatness(profile: np.ndarray) -> np.ndarray:
+    """Share of each profile's slices with returns whose top is within ``FLAT_TOLERANCE`` of
+    the highest: 1 for a box's flat top, lower where the top rises and falls; NaN without
+    a profile."""
+    seen = profile > 0
+    top = profile.max(axis=1, initial=0.0)
+    at_top = seen & (profile >= top[:, None] - FLAT_TOLERANCE)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return at_top.sum(axis=1) / seen.sum(axis=1)
+
+
+def box_likeness(profile: np.ndarray) -> np.ndarray:
+    """0..1 per cluster: how much its profile says "a box lying there, not a body": a flat
+    top higher than a body on its back reaches (module constants); 0 without a profile."""
+    top = profile.max(axis=1, initial=0.0)
+    flat = np.nan_to_num(top_flatness(profile), nan=0.0)
+    return _ramp(flat, *FLAT_SHARE) * _ramp(top, *BACK_MAX_HEIGHT)
+
+
 def size_ranges(params: FusionParams) -> dict[str, tuple[SizeRange, ...]]:
     """Every class's ranges; persons from the parameters."""
     return {
@@ -106,6 +153,8 @@ def classify_all(clusters: Sequence[Cluster], params: FusionParams,
         np.max([_soft(h, r.height) * _soft(l, r.length) * _soft(w, r.width) for r in table[k]], axis=0)
         for k in labels
     ], axis=1)
+    if "person_lying" in labels:  # a flat-topped box is no body lying on its side
+        scores[:, labels.index("person_lying")] *= 1.0 - box_likeness(profiles(clusters))
     best = scores.argmax(axis=1)
     points = np.array([c.n_points for c in clusters], dtype=np.float64)
     support = np.minimum(1.0, points / (3.0 * params.min_points))

@@ -26,6 +26,7 @@ from services.lidar.params import LidarParams
 _LSHAPE_MAX_POINTS = 150  # points per cluster the orientation search scores
 _LSHAPE_COARSE_DEG = 5.0
 _CLOSENESS_FLOOR = 0.01  # d0 of Zhang et al.: distances below 1 cm count as 1 cm
+PROFILE_SLICES = 8  # slices of a cluster's height profile along its length
 
 
 @dataclass(frozen=True)
@@ -130,6 +131,21 @@ def complete_rects(
     return np.where(front_high, hi - typical, lo), np.where(front_low, lo + typical, hi)
 
 
+def height_profiles(along: np.ndarray, lo: np.ndarray, hi: np.ndarray, heights: np.ndarray,
+                    run: np.ndarray, slices: int = PROFILE_SLICES) -> np.ndarray:
+    """Highest point above the ground in each of ``slices`` equal slices of every run's
+    extent ``lo``…``hi`` along its length (runs × slices, 0 where a slice has no point).
+
+    A box (a knocked-over locker) has the same top all along; a body's top rises and falls
+    (head, shoulders, hips, legs); the classifier reads the shape off this profile.
+    """
+    frac = (along - lo[run]) / np.maximum(hi - lo, 1e-9)[run]
+    k = np.clip((frac * slices).astype(np.intp), 0, slices - 1)
+    out = np.zeros(len(lo) * slices)
+    np.maximum.at(out, run * slices + k, heights)
+    return out.reshape(len(lo), slices)
+
+
 def _rotate(x: np.ndarray, y: np.ndarray, yaw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Coordinates along (yaw, yaw + 90°)."""
     c, s = np.cos(yaw), np.sin(yaw)
@@ -182,6 +198,7 @@ def describe_all(
     a_lo, a_hi = np.minimum.reduceat(along, g.first), np.maximum.reduceat(along, g.first)
     c_lo, c_hi = np.minimum.reduceat(across, g.first), np.maximum.reduceat(across, g.first)
     obb_mid_a, obb_mid_c = (a_lo + a_hi) / 2, (c_lo + c_hi) / 2
+    profile = height_profiles(along, a_lo, a_hi, heights[g.order], run)
     obb_xy = mean + np.stack([obb_mid_a * np.cos(yaw) - obb_mid_c * np.sin(yaw),
                               obb_mid_a * np.sin(yaw) + obb_mid_c * np.cos(yaw)], axis=1)
     # raw returns: exact axis-aligned box and the return closest to the centroid
@@ -210,6 +227,7 @@ def describe_all(
     passed = (a_hi - a_lo <= p.cluster_max_length) & (height <= p.cluster_max_height)
     passed &= rng <= p.cluster_max_range
     out: list[Cluster] = []
+    rows = profile.tolist()
     for k in np.flatnonzero(passed).tolist():
         out.append(Cluster(
             id=len(out),
@@ -226,6 +244,7 @@ def describe_all(
             height=max(float(height[k]), 0.0),
             closest_point=_vec3(closest[k]),
             range=float(rng[k]),
+            height_profile=tuple(rows[k]),
         ))
     return out
 

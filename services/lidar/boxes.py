@@ -171,14 +171,12 @@ def describe_all(
     ``cluster_max_range``.
     """
     p = params
-    g = Groups.of(labels)
-    if len(g.first) == 0:
+    labelled = labels >= 0
+    if not labelled.any():
         return []
-    count = g.sum(weights)
+    count = np.bincount(labels[labelled], weights[labelled])
     keep = (count >= p.cluster_min_points) & (count <= p.cluster_max_points)
-    slot = np.full(int(labels.max()) + 1, -1)
-    slot[g.label] = np.arange(len(g.label))
-    labels = np.where((labels >= 0) & keep[slot[np.maximum(labels, 0)]], labels, -1)
+    labels = np.where(labelled & keep[np.maximum(labels, 0)], labels, -1)
     g = Groups.of(labels)
     if len(g.first) == 0:
         return []
@@ -204,12 +202,14 @@ def describe_all(
     # raw returns: exact axis-aligned box and the return closest to the centroid
     rg = Groups.of(raw_labels)
     rslot = np.searchsorted(rg.label, g.label)
-    r_lo, r_hi = rg.min(raw)[rslot], rg.max(raw)[rslot]
+    raw_sorted = raw[rg.order]
+    r_lo = np.minimum.reduceat(raw_sorted, rg.first, axis=0)[rslot]
+    r_hi = np.maximum.reduceat(raw_sorted, rg.first, axis=0)[rslot]
     rrun = rg.run()
     centre_of_run = np.zeros((len(rg.first), 3))
     centre_of_run[rslot] = centroid
-    raw_sorted = raw[rg.order]
-    dist2 = ((raw_sorted - centre_of_run[rrun]) ** 2).sum(axis=1)
+    offset = raw_sorted - centre_of_run[rrun]
+    dist2 = np.einsum("ij,ij->i", offset, offset)
     # the first point of each run at its run's smallest distance
     nearest = np.flatnonzero(dist2 == np.minimum.reduceat(dist2, rg.first)[rrun])
     firsts = nearest[np.r_[True, rrun[nearest][1:] != rrun[nearest][:-1]]]

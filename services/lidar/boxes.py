@@ -60,30 +60,33 @@ class Groups:
         return np.minimum.reduceat(values[self.order], self.first, axis=0)
 
 
-def _edge_distance(c: np.ndarray, first: np.ndarray, run: np.ndarray) -> np.ndarray:
+def _edge_distance(c: np.ndarray, first: np.ndarray, size: np.ndarray) -> np.ndarray:
     """Distance of each coordinate to the nearer end of its run's extent (per angle)."""
-    hi, lo = np.maximum.reduceat(c, first)[run], np.minimum.reduceat(c, first)[run]
+    hi = np.repeat(np.maximum.reduceat(c, first), size, axis=0)
+    lo = np.repeat(np.minimum.reduceat(c, first), size, axis=0)
     return np.minimum(hi - c, c - lo)
 
 
-def _closeness(x: np.ndarray, y: np.ndarray, theta: np.ndarray, first: np.ndarray,
-               run: np.ndarray) -> np.ndarray:
-    """Closeness score (runs × angles) of each run at each of its candidate angles.
+def _closeness(u: np.ndarray, v: np.ndarray, delta: np.ndarray, first: np.ndarray,
+               size: np.ndarray) -> np.ndarray:
+    """Closeness score (runs × angles) of each run at each angle of ``delta``, the points
+    given already rotated to their run's base angle (``u``, ``v``).
 
     Points near an edge of the run's bounding rectangle at that angle score high, so the
     best angle lines the edges up with the visible sides (an L, or one straight side).
-    The trigonometry is per run and angle, not per point; float32 is plenty for a score.
+    The angles are shared by all runs, so no per-point trigonometry; float32 is plenty
+    for a score.
     """
-    cos = np.cos(theta).astype(np.float32)[run]
-    sin = np.sin(theta).astype(np.float32)[run]
-    xf, yf = x.astype(np.float32)[:, None], y.astype(np.float32)[:, None]
-    d = np.minimum(_edge_distance(xf * cos + yf * sin, first, run),
-                   _edge_distance(yf * cos - xf * sin, first, run))
+    cos, sin = np.cos(delta).astype(np.float32), np.sin(delta).astype(np.float32)
+    uf, vf = u.astype(np.float32)[:, None], v.astype(np.float32)[:, None]
+    d = np.minimum(_edge_distance(uf * cos + vf * sin, first, size),
+                   _edge_distance(vf * cos - uf * sin, first, size))
     return np.add.reduceat(1.0 / np.maximum(d, np.float32(_CLOSENESS_FLOOR)), first)
 
 
 def lshape_yaws(xy: np.ndarray, groups: Groups, step_deg: float) -> np.ndarray:
-    """L-shape orientation in [0, π/2) of every cluster: 5° steps, then ``step_deg`` steps.
+    """L-shape orientation in [0, π/2) of every cluster: 5° steps, then ``step_deg`` steps
+    around each cluster's best coarse angle.
 
     Each cluster is scored on at most ``_LSHAPE_MAX_POINTS`` of its points, taken evenly.
     """
@@ -93,14 +96,14 @@ def lshape_yaws(xy: np.ndarray, groups: Groups, step_deg: float) -> np.ndarray:
     run = groups.run()[keep]
     pts = xy[groups.order[keep]]
     first = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
+    size = np.diff(np.r_[first, len(run)])
     coarse_step = max(_LSHAPE_COARSE_DEG, step_deg)
     coarse = np.radians(np.arange(0.0, 90.0, coarse_step))
-    score = _closeness(pts[:, 0], pts[:, 1], np.broadcast_to(coarse, (len(first), len(coarse))),
-                       first, run)
-    best = coarse[np.argmax(score, axis=1)]
-    fine = best[:, None] + np.radians(np.arange(-coarse_step + step_deg, coarse_step, step_deg))
-    score = _closeness(pts[:, 0], pts[:, 1], fine, first, run)
-    return np.mod(fine[np.arange(len(first)), np.argmax(score, axis=1)], np.pi / 2)
+    best = coarse[np.argmax(_closeness(pts[:, 0], pts[:, 1], coarse, first, size), axis=1)]
+    u, v = _rotate(pts[:, 0], pts[:, 1], best[run])
+    fine = np.radians(np.arange(-coarse_step + step_deg, coarse_step, step_deg))
+    score = _closeness(u, v, fine, first, size)
+    return np.mod(best + fine[np.argmax(score, axis=1)], np.pi / 2)
 
 
 def complete_rects(

@@ -6,7 +6,10 @@ Real processes on 127.0.0.1: a router and the center (``python -m services.cente
    site, half of them re-sightings of 5,000 things, all five kinds).
 2. Queries through zenoh from this process, one at a time, for every ``sar/center/*`` key
    and a few parameterised selectors; p50/p99 per selector. The same queries on the store
-   in-process are the reference (what zenoh + JSON add).
+   in-process are the reference (what zenoh + JSON add). The center keeps a reply until
+   the store's next commit, so this measures a center whose store is quiet between
+   queries; a second pass ingests one report (untimed) before every query, so that each
+   reply is computed afresh (``after_commit_*``: a center under a steady stream of reports).
 3. Ingest on top of the 100k: ``in_flight`` threads each sending encoded reports with a
    ``get`` on ``sar/center/ingest`` and waiting for the ack (what the uplink does);
    reports/s, median of ``rounds``. Baseline in the same run: the center restarted with
@@ -18,6 +21,7 @@ The machine's 1-minute load average before and after is printed too: on 2 shared
 p99 latencies follow other processes' load more than the center's own work.
 
     python bench/center.py [--reports 100000] [--ingest 3000] [--rounds 3] [--queries 200]
+                           [--queries-after-commit 100]
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -125,18 +129,17 @@ def quantiles(ms: list[float]) -> dict[str, float]:
     return {"p50_ms": round(float(p50), 3), "p99_ms": round(float(p99), 3)}
 
 
-def bench_queries(s: zenoh.Session, db: Path, n: int) -> dict[str, Any]:
-    """Query latency through zenoh, selectors interleaved (one of each per round, after a
-    warm-up round) so a passing hiccup of this shared machine is not all charged to one key."""
-    out: dict[str, Any] = {}
+def timed_queries(s: zenoh.Session, rounds: int,
+                  before: Callable[[], None] | None = None) -> tuple[dict[str, list[float]], dict[str, int]]:
+    """Selectors interleaved (one of each per round, after a warm-up round) so a passing
+    hiccup of this shared machine is not all charged to one key; ``before`` runs untimed
+    ahead of each query."""
     ms: dict[str, list[float]] = {sel: [] for sel in SELECTORS}
     sizes: dict[str, int] = {}
-    # This process holds every prefilled report: keep its own cyclic GC passes out of the
-    # latencies it measures (a client asking the center holds nothing of the sort).
-    gc.collect()
-    gc.freeze()
-    for rnd in range(n + 1):
+    for rnd in range(rounds + 1):
         for sel in SELECTORS:
+            if before is not None:
+                before()
             t0 = time.perf_counter()
             (reply,) = get(s, f"sar/center/{sel}", timeout=5)
             if reply.key is None:
@@ -144,9 +147,15 @@ def bench_queries(s: zenoh.Session, db: Path, n: int) -> dict[str, Any]:
             if rnd:
                 ms[sel].append((time.perf_counter() - t0) * 1e3)
             sizes[sel] = len(reply.payload)
+    return ms, sizes
+
+
+def store_queries(db: Path, n: int) -> dict[str, list[float]]:
+    """The same selectors on the store in this process: no zenoh, no JSON of the reply."""
     store = Store(db)
+    out: dict[str, list[float]] = {}
     for sel in SELECTORS:
-        local = []
+        local = out[sel] = []
         key, _, params = sel.partition("?")
         raw = dict(p.split("=", 1) for p in params.split(";") if p)
         name = key.split("/")[0]
@@ -166,10 +175,39 @@ def bench_queries(s: zenoh.Session, db: Path, n: int) -> dict[str, Any]:
             else:
                 store.robot(key.split("/")[1])
             local.append((time.perf_counter() - t0) * 1e3)
-        out[sel] = {**quantiles(ms[sel]), "store_p99_ms": quantiles(local)["p99_ms"],
-                    "reply_bytes": sizes[sel]}
     store.close()
     return out
+
+
+def bench_queries(s: zenoh.Session, db: Path, n: int, n_after_commit: int,
+                  things: list[tuple[float, float, str]]) -> tuple[dict[str, Any], dict[str, float]]:
+    """Per selector: latency through zenoh on a quiet store, then each after a commit."""
+    # This process holds every prefilled report: keep its own cyclic GC passes out of the
+    # latencies it measures (a client asking the center holds nothing of the sort).
+    gc.collect()
+    gc.freeze()
+    quiet, sizes = timed_queries(s, n)
+    # the center's own time per query (queue to reply), to tell its work from transport
+    (st,) = get(s, "sar/center/stats", timeout=5)
+    served = json.loads(st.payload)["center"]
+    center_side = {k[6:-3]: v["p99"] for k, v in served.items()
+                   if k.startswith("query_") and k.endswith("_ms")}
+    rng = random.Random("after-commit")
+    sent = iter(range(10**9))
+
+    def commit_one() -> None:
+        payload = encode(make_report(rng, f"ac-{next(sent):08d}", things, robot="r0"))
+        (r,) = get(s, keys.center_ingest("r0"), IngestAck, payload, timeout=10)
+        if not isinstance(r.value, IngestAck):
+            raise RuntimeError(f"ingest before a query failed: {r.error}")
+
+    after_commit, _ = timed_queries(s, n_after_commit, commit_one)
+    local = store_queries(db, n)
+    out = {sel: {**quantiles(quiet[sel]),
+                 **{f"after_commit_{k}": v for k, v in quantiles(after_commit[sel]).items()},
+                 "store_p99_ms": quantiles(local[sel])["p99_ms"], "reply_bytes": sizes[sel]}
+           for sel in SELECTORS}
+    return out, center_side
 
 
 def bench_ingest(s: zenoh.Session, n: int, in_flight: int, tag: str) -> float:
@@ -239,6 +277,8 @@ def main() -> int:
     ap.add_argument("--ingest", type=int, default=3000, help="reports sent per ingest round")
     ap.add_argument("--rounds", type=int, default=3, help="ingest rounds (the median is shown)")
     ap.add_argument("--queries", type=int, default=200, help="queries per selector")
+    ap.add_argument("--queries-after-commit", type=int, default=100,
+                    help="queries per selector, each after a commit")
     ap.add_argument("--in-flight", type=int, default=64,
                     help="parallel ingest queries (the uplink's max_in_flight default)")
     args = ap.parse_args()
@@ -247,7 +287,7 @@ def main() -> int:
     with tempfile.TemporaryDirectory(prefix="sarbot-bench-center-") as d:
         tmp = Path(d)
         db = tmp / "center.db"
-        prefill_rate, _ = prefill(db, args.reports, rng)
+        prefill_rate, things = prefill(db, args.reports, rng)
         port = free_port()
         center = ["services.center", "--connect", f"tcp/127.0.0.1:{port}", "--db-path", str(db)]
         with process(["services.router", "--listen", f"tcp/127.0.0.1:{port}", "--scope", "center"],
@@ -257,12 +297,8 @@ def main() -> int:
             assert s is not None
             with s:
                 with process(center, tmp / "center.log", "center_ready"):
-                    queries = bench_queries(s, db, args.queries)
-                    # the center's own time per query (queue to reply), to tell its work from transport
-                    (st,) = get(s, "sar/center/stats", timeout=5)
-                    served = json.loads(st.payload)["center"]
-                    center_side = {k[6:-3]: v["p99"] for k, v in served.items()
-                                   if k.startswith("query_") and k.endswith("_ms")}
+                    queries, center_side = bench_queries(s, db, args.queries,
+                                                         args.queries_after_commit, things)
                     ingest = statistics.median(
                         bench_ingest(s, args.ingest, args.in_flight, f"group{i}")
                         for i in range(args.rounds))
@@ -279,6 +315,7 @@ def main() -> int:
         "query_p99_ms": max(v["p99_ms"] for v in queries.values()),
         "query_p99_ms_plain_keys": max(v["p99_ms"] for v in keyed.values()),
         "query_p99_ms_median_selector": statistics.median(v["p99_ms"] for v in queries.values()),
+        "query_p99_ms_after_commit": max(v["after_commit_p99_ms"] for v in queries.values()),
         "center_side_p99_ms": center_side,
         "baseline_ingest_per_s_commit_per_report": round(baseline),
         "uplink_end_to_end_per_s": round(uplink),

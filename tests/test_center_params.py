@@ -6,7 +6,7 @@ from datetime import UTC, datetime
 
 import pytest
 
-from services.center.params import ALL_PARAMS, QueryError, parse_params, parse_time
+from services.center.params import ALL_PARAMS, QueryError, moves_with_clock, parse_params, parse_time
 
 NOW = 1_700_000_000.0
 
@@ -72,3 +72,9 @@ def test_limit_bounds_are_settings() -> None:
     assert parse_params({}, key="k", default_limit=500).limit == 500
     with pytest.raises(QueryError, match="from 1 to 50"):
         parse_params({"limit": "51"}, key="k", max_limit=50)
+
+
+def test_only_seconds_ago_make_a_selector_move_with_the_clock() -> None:
+    assert moves_with_clock({"since": "600"}) and moves_with_clock({"until": " 0 ", "kind": "x"})
+    assert not moves_with_clock({"since": "2024-05-01T12:00:00Z", "limit": "5"})
+    assert not moves_with_clock({})

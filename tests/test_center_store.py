@@ -235,6 +235,40 @@ def test_geo_origin_is_learnt_from_a_report_with_both_frames_and_kept(tmp_path: 
     again.close()
 
 
+def test_kept_json_follows_every_change_and_the_generation_moves(tmp_path: Path) -> None:
+    """The map's Features and the lists' items are kept between replies: after each change
+    they must still be exactly what a store that kept nothing (opened afresh) answers."""
+    s = Store(tmp_path / "c.db")
+
+    def check() -> str:
+        fresh = Store(tmp_path / "c.db")
+        try:
+            for p in (q(), q(bbox="0,0,10,10"), q(kind="victim", limit="1")):
+                assert s.map_json(p) == fresh.map_json(p)
+            for name, p in (("victims", q()), ("victims", q(robot="r2")), ("hazards", q(kind="hole"))):
+                want = [json.dumps(o, separators=(",", ":")) for o in fresh.objects(name, p)]
+                assert s.objects_json(name, p) == want, name
+        finally:
+            fresh.close()
+        return s.map_json(q())
+
+    gen = s.generation
+    s.ingest([report(pos=(1.0, 1.0, 0.0), confidence=0.5),
+              report("hazard", pos=(5.0, 5.0, 1.0), label="hole")], now=T0)
+    assert s.generation > gen
+    before = check()
+    s.ingest([report(pos=(1.4, 1.0, 0.0), robot="r2", confidence=0.9, description="moving")],
+             now=T0 + 5)  # a re-sighting: position, confidence, robots, description change
+    moved = check()
+    assert moved != before and '"robots":["r1","r2"]' in moved
+    gen = s.generation
+    s.set_services("r2", ["fusion"], now=T0 + 6)  # no object changes, but a commit
+    assert s.generation > gen
+    s.ingest([report(pos=(30.0, -40.0, 0.0), latitude=45.0, longitude=7.0)], now=T0 + 7)
+    assert '"geo_origin"' in check(), "an origin learnt later re-places every Feature"
+    s.close()
+
+
 def test_everything_survives_reopening(tmp_path: Path) -> None:
     s = Store(tmp_path / "c.db", synchronous="NORMAL")
     batch = [report(pos=(i, 0, 0)) for i in range(0, 20, 2)]

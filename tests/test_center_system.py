@@ -225,6 +225,26 @@ def test_query_keys_answer_json_msgpack_and_errors(server: Any, capsys: pytest.C
     assert "since='soon'" in capsys.readouterr().err
 
 
+def test_replies_are_reused_until_the_next_commit(server: Any) -> None:
+    _, _, s = server
+
+    def hits() -> int:
+        return int(reply_json(s, "sar/center/stats")["center"].get("reply_cache_hits", 0))
+
+    assert ingest(s, encode(make_report("r1", 1)))[0].value is not None
+    first = reply_json(s, "sar/center/victims")
+    n = hits()
+    assert reply_json(s, "sar/center/victims") == first and hits() == n + 1
+    fc = reply_json(s, "sar/center/map")
+    assert reply_json(s, "sar/center/map") == fc and hits() == n + 2
+    assert ingest(s, encode(make_report("r1", 2)))[0].value is not None  # a commit: all stale
+    assert reply_json(s, "sar/center/victims")["count"] == 2 and hits() == n + 2
+    assert len(reply_json(s, "sar/center/map")["features"]) == 2
+    for _ in range(2):  # "600 s ago" is another time at every call
+        assert reply_json(s, "sar/center/victims?since=600")["count"] == 2
+    assert hits() == n + 2
+
+
 def robot_state(s: zenoh.Session, robot: str) -> dict[str, Any]:
     """``sar/center/robots/<robot>``, or {} while the center does not know it."""
     replies = get(s, f"sar/center/robots/{robot}", timeout=5)

@@ -1,7 +1,7 @@
 """The uplink as a real process: killed mid-stream, and a server gone for 30 s.
 
 Reports come from a caching (advanced) publisher, as fusion's should: what it published
-while the uplink was down is fetched again by the uplink's history subscriber.
+while the uplink was down is fetched again from that cache by the restarted uplink.
 """
 
 from __future__ import annotations
@@ -34,11 +34,6 @@ def outbox_counts(path: Path, capsys: pytest.CaptureFixture[str]) -> dict[str, i
     return out
 
 
-# zenoh-ext's history retrieval races with live samples: when the restarted uplink sees a live
-# report before the cached ones arrive, the advanced subscriber drops the older ones (seen here
-# in about 1 of 5 restarts: a contiguous run of the reports published while it was down).
-# Until the uplink recovers them another way, the scenario is re-run rather than hidden.
-@pytest.mark.flaky(reruns=2)
 def test_uplink_killed_mid_stream_and_restarted(procs: Callable[..., Proc], tmp_path: Path,
                                                 capsys: pytest.CaptureFixture[str]) -> None:
     port = free_port()

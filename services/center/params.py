@@ -65,6 +65,18 @@ def parse_time(name: str, value: str, now: float) -> float:
     return t.timestamp()
 
 
+def moves_with_clock(raw: Mapping[str, str]) -> bool:
+    """Whether ``since`` or ``until`` is given in seconds ago: then the same selector means
+    another time range at every call, and its answer cannot be reused."""
+    for name in ("since", "until"):
+        try:
+            float(raw.get(name, "").strip())
+        except ValueError:
+            continue
+        return True
+    return False
+
+
 def _parse_bbox(value: str) -> tuple[float, float, float, float]:
     parts = value.split(",")
     try:

@@ -10,6 +10,9 @@ and the query keys use the session directly and reply when their work is done.
 Queries (``sar/center/<name>``) are answered by a small pool of threads, as JSON
 (``application/json``) or, with ``format=msgpack``, as msgpack (``application/msgpack``),
 on the queryable's own key, so a wildcard query (``sar/center/*``) tells the replies apart.
+Encoded replies are kept per selector until the store's next commit (its ``generation``),
+so a selector asked again before new reports arrive costs a lookup; selectors whose time
+range is relative to now (``since=600``) and ``stats`` are computed every time.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import msgpack
+import numpy as np
 import zenoh
 from pydantic import Field, field_validator
 
@@ -34,10 +38,10 @@ from common import log as logs
 from common.codec import DecodeError, decode, encode, encoding_of
 from common.config import NodeSettings
 from common.messages import REPORT_KINDS, Header, IngestAck, Report
-from common.node import Node, Window
+from common.node import Node
 from services.center.geo import GeoOrigin
-from services.center.params import ALL_PARAMS, Params, QueryError, parse_params
-from services.center.store import INCIDENT_KINDS, OBJECT_QUERIES, Ingested, Store
+from services.center.params import ALL_PARAMS, Params, QueryError, moves_with_clock, parse_params
+from services.center.store import INCIDENT_KINDS, OBJECT_QUERIES, Ingested, Store, compact
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
@@ -62,6 +66,8 @@ class CenterSettings(NodeSettings):
     liveliness_debounce_s: float = Field(
         default=0.3, ge=0, description="group token changes this long before recording them")
     query_workers: int = Field(default=2, ge=1, le=16, description="threads answering queries")
+    reply_cache_mb: float = Field(
+        default=64.0, ge=0, description="encoded replies kept until the next commit (0: none)")
 
     @field_validator("geo_origin")
     @classmethod
@@ -102,13 +108,47 @@ class _Queue:
         return len(self._items)
 
 
+class _Durations:
+    """The last ``size`` values of a timing in a numpy ring, and how many were ever added."""
+
+    __slots__ = ("values", "seen")
+
+    def __init__(self, size: int) -> None:
+        self.values = np.empty(size)
+        self.seen = 0
+
+    def add(self, value: float) -> None:
+        self.values[self.seen % len(self.values)] = value
+        self.seen += 1
+
+    def recent(self) -> np.ndarray:
+        """A copy of the values kept (in no particular order)."""
+        return self.values[:min(self.seen, len(self.values))].copy()
+
+
+def _quantiles(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
+    """numpy's default (linear) percentiles, from a partial sort in place.
+
+    ``stats`` asks for a dozen windows at once; ``np.percentile`` on a list per window (as
+    ``common.node.Window`` does) made that reply cost 3.7 ms, ten times the store's part.
+    """
+    n = len(values)
+    if n == 0:
+        return [0.0 for _ in qs]
+    spots = [(int(q * (n - 1)), q * (n - 1)) for q in qs]
+    values.partition(sorted({i for lo, _ in spots for i in (lo, min(lo + 1, n - 1))}))
+    return [float(values[lo] + (values[min(lo + 1, n - 1)] - values[lo]) * (pos - lo))
+            for lo, pos in spots]
+
+
 class Metrics:
     """Counters and timing windows shared by the center's threads (each update is locked)."""
 
-    def __init__(self) -> None:
+    def __init__(self, size: int = 1024) -> None:
         self._lock = threading.Lock()
+        self._size = size
         self._counts: Counter[str] = Counter()
-        self._windows: dict[str, Window] = {}
+        self._windows: dict[str, _Durations] = {}
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -116,16 +156,70 @@ class Metrics:
 
     def timing(self, name: str, value: float) -> None:
         with self._lock:
-            self._windows.setdefault(name, Window()).add(value)
+            window = self._windows.get(name)
+            if window is None:
+                window = self._windows[name] = _Durations(self._size)
+            window.add(value)
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             out: dict[str, Any] = dict(self._counts)
-            windows = list(self._windows.items())
-        for name, w in windows:
-            p50, p99 = w.quantiles()
-            out[name] = {"p50": round(p50, 3), "p99": round(p99, 3), "n": w.count}
+            windows = [(name, w.recent(), w.seen) for name, w in self._windows.items()]
+        for name, values, seen in windows:
+            p50, p99 = _quantiles(values, (0.5, 0.99))
+            out[name] = {"p50": round(p50, 3), "p99": round(p99, 3), "n": seen}
         return out
+
+
+#: One reply to send: key, encoded payload, encoding.
+Reply = tuple[str, bytes, zenoh.Encoding]
+
+
+class ReplyCache:
+    """Encoded replies by selector, valid while the store's generation is the one they were
+    computed under; the oldest go first when ``max_bytes`` is reached.
+
+    A reply is tagged with the generation read *before* it was computed, so one computed
+    across a commit is never taken for the newer state.
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        self.max_bytes = max_bytes
+        self._lock = threading.Lock()
+        self._entries: dict[Any, list[Reply]] = {}
+        self._sizes: dict[Any, int] = {}
+        self._bytes = 0
+        self._generation = -1
+
+    def _at(self, generation: int) -> bool:
+        """Move to ``generation`` if it is newer (dropping everything); False if older."""
+        if generation > self._generation:
+            self._entries.clear()
+            self._sizes.clear()
+            self._bytes = 0
+            self._generation = generation
+        return generation == self._generation
+
+    def get(self, key: Any, generation: int) -> list[Reply] | None:
+        with self._lock:
+            return self._entries.get(key) if self._at(generation) else None
+
+    def put(self, key: Any, generation: int, replies: list[Reply]) -> None:
+        size = sum(len(payload) for _, payload, _ in replies)
+        if size > self.max_bytes:
+            return
+        with self._lock:
+            if not self._at(generation):
+                return
+            self._bytes -= self._sizes.pop(key, 0)
+            self._entries.pop(key, None)
+            while self._bytes + size > self.max_bytes:
+                oldest = next(iter(self._entries))
+                del self._entries[oldest]
+                self._bytes -= self._sizes.pop(oldest)
+            self._entries[key] = replies
+            self._sizes[key] = size
+            self._bytes += size
 
 
 def _error(query: zenoh.Query, message: str) -> None:
@@ -146,6 +240,7 @@ class Center:
         self._live: dict[str, Counter[str]] = {}
         self._due: dict[str, float] = {}
         self._live_lock = threading.Lock()
+        self._replies = ReplyCache(int(settings.reply_cache_mb * 2**20))
         session = node.session
         self._declared = [session.declare_queryable(keys.center_ingest("*"), self._ingest_q.push)]
         for name in keys.CENTER_QUERIES:
@@ -318,9 +413,23 @@ class Center:
 
     def _answer(self, name: str, q: zenoh.Query) -> None:
         raw: dict[str, str] = dict(q.parameters)  # type: ignore[call-overload]
+        asked = str(q.key_expr)
+        cacheable = name != "stats" and not moves_with_clock(raw)
+        key = (name, asked, tuple(sorted(raw.items())))
+        generation = self.store.generation
+        replies = self._replies.get(key, generation) if cacheable else None
+        if replies is None:
+            replies = self._compute(name, asked, raw)
+            if cacheable:
+                self._replies.put(key, generation, replies)
+        else:
+            self.metrics.count("reply_cache_hits")
+        for reply_key, payload, encoding in replies:
+            q.reply(reply_key, payload, encoding=encoding)
+
+    def _compute(self, name: str, asked: str, raw: dict[str, str]) -> list[Reply]:
         if name == "robot":
-            self._answer_robots(q, raw)
-            return
+            return self._robot_replies(asked, raw)
         key = keys.center(name)
         p = parse_params(raw, key=key, **self._rules(name))
         body: Any
@@ -330,12 +439,14 @@ class Center:
                     "uptime_s": round(time.time() - self._started, 3)}
         elif name == "map":
             body = self.store.map_json(p) if p.format == "json" else self.store.map(p)
+        elif p.format == "json" and name in OBJECT_QUERIES:  # items kept encoded by the store
+            items = self.store.objects_json(name, replace(p, limit=p.limit + 1))
+            head = compact(_list_head(key, p, len(items)))
+            body = f'{head[:-1]},"items":[{",".join(items[:p.limit])}]}}'
         else:
-            fetch = self._list_query(name)
-            rows = fetch(replace(p, limit=p.limit + 1))
-            body = {"key": key, "count": min(len(rows), p.limit), "limit": p.limit,
-                    "more": len(rows) > p.limit, "items": rows[:p.limit]}
-        _reply(q, key, body, p)
+            rows = self._list_query(name)(replace(p, limit=p.limit + 1))
+            body = {**_list_head(key, p, len(rows)), "items": rows[:p.limit]}
+        return [(key, *_encode(body, p))]
 
     def _list_query(self, name: str) -> Callable[[Params], list[dict[str, Any]]]:
         if name in OBJECT_QUERIES:
@@ -361,29 +472,31 @@ class Center:
             rules["allowed"] = ALL_PARAMS
         return rules
 
-    def _answer_robots(self, q: zenoh.Query, raw: dict[str, str]) -> None:
+    def _robot_replies(self, asked: str, raw: dict[str, str]) -> list[Reply]:
         """``sar/center/robots/<robot>``: one reply per known robot the key expression names."""
         p = parse_params(raw, key="sar/center/robots/<robot>", allowed=frozenset({"format"}))
-        asked = zenoh.KeyExpr(str(q.key_expr))
-        exact = "*" not in str(asked)
-        if exact:
-            robot = str(asked).rsplit("/", 1)[1]
-            _reply(q, str(asked), self.store.robot(robot), p)
-            return
+        if "*" not in asked:
+            robot = asked.rsplit("/", 1)[1]
+            return [(asked, *_encode(self.store.robot(robot), p))]
+        expr = zenoh.KeyExpr(asked)
+        out = []
         for robot in self.store.known_robots():
             key = keys.center("robots", robot)
-            if asked.intersects(zenoh.KeyExpr(key)):
-                _reply(q, key, self.store.robot(robot), p)
+            if expr.intersects(zenoh.KeyExpr(key)):
+                out.append((key, *_encode(self.store.robot(robot), p)))
+        return out
 
 
-def _reply(q: zenoh.Query, key: str, body: Any, p: Params) -> None:
-    """Reply ``body`` in the asked format; a str body is JSON text already."""
+def _list_head(key: str, p: Params, fetched: int) -> dict[str, Any]:
+    """A list reply but its items; ``fetched`` rows were asked with ``limit + 1``."""
+    return {"key": key, "count": min(fetched, p.limit), "limit": p.limit, "more": fetched > p.limit}
+
+
+def _encode(body: Any, p: Params) -> tuple[bytes, zenoh.Encoding]:
+    """``body`` in the asked format; a str body is JSON text already."""
     if p.format == "msgpack":
-        q.reply(key, msgpack.packb(body, use_bin_type=True), encoding=MSGPACK)
-    elif isinstance(body, str):
-        q.reply(key, body, encoding=JSON)
-    else:
-        q.reply(key, json.dumps(body, separators=(",", ":"), allow_nan=False), encoding=JSON)
+        return msgpack.packb(body, use_bin_type=True), MSGPACK
+    return (body if isinstance(body, str) else compact(body)).encode(), JSON
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,6 +21,10 @@ What is kept, all in the site frame (metres):
   report and counts;
 - ``incidents``: the timeline (found, confirmed by another robot, opening changed, robot
   online/offline, service up/down).
+
+For the queries, :attr:`Store.generation` counts commits (the service reuses a reply while
+it has not moved), and each object's JSON, as the map and the lists show it, is kept with
+its sighting count, so a reply after a commit encodes only the objects that changed.
 """
 
 from __future__ import annotations
@@ -101,7 +105,9 @@ CREATE TABLE IF NOT EXISTS objects (
 CREATE INDEX IF NOT EXISTS objects_seen ON objects (kind, last_seen);
 CREATE INDEX IF NOT EXISTS objects_label ON objects (kind, label, last_seen);
 CREATE INDEX IF NOT EXISTS objects_xy ON objects (cx, cy);
-CREATE INDEX IF NOT EXISTS objects_all ON objects (last_seen) WHERE x IS NOT NULL;
+DROP INDEX IF EXISTS objects_all;
+CREATE INDEX IF NOT EXISTS objects_map ON objects (last_seen, id, x, y, cx, cy, sightings)
+    WHERE x IS NOT NULL;
 CREATE TABLE IF NOT EXISTS object_robots (
     robot TEXT NOT NULL,
     object_id INTEGER NOT NULL,
@@ -145,10 +151,10 @@ _OBJECT_COLS = (
     "o.robots, o.first_seen, o.last_seen, o.state, o.width, o.passable, o.description, "
     "o.best_report, o.last_report"
 )
-#: One GeoJSON Feature per row; robot ids are single key chunks, so joining them needs no
+#: One GeoJSON Feature per object; robot ids are single key chunks, so joining them needs no
 #: escaping. Absent state/width/passable/description are null.
 _FEATURE_SQL = """
-SELECT json_object(
+SELECT o.id, o.sightings, json_object(
     'type', 'Feature', 'id', o.kind || '-' || o.id,
     'geometry', json_object('type', 'Point', 'coordinates', json_array({coords}, round(o.z, 3))),
     'properties', json_object(
@@ -157,8 +163,14 @@ SELECT json_object(
         'last_seen', o.last_seen, 'state', o.state, 'width', o.width,
         'passable', CASE o.passable WHEN 1 THEN json('true') WHEN 0 THEN json('false') END,
         'description', nullif(o.description, '')))
-FROM objects o {index} WHERE {where} ORDER BY o.last_seen DESC LIMIT ?
+FROM objects o WHERE o.id IN ({ids})
 """
+#: JSON texts kept (map Features, list items; ~400 B each): emptied when it grows past this.
+_MAX_KEPT = 50_000
+#: Most ``?`` parameters in one statement (SQLite builds before 3.32 allow 999).
+_MAX_VARS = 500
+#: Bytes of the database file each reader maps (address space, not memory).
+_READER_MMAP = 1 << 30
 _INCIDENT_COLS = "id, t, kind, robot, object_id, object_kind, report_id, x, y, summary"
 _ROBOT_COLS = "robot, online, online_since, offline_since, first_seen, last_report, reports, services"
 
@@ -203,12 +215,28 @@ class Store:
         self._w = self._db.writer
         self._w.executescript(_SCHEMA)
         self._configured_geo = geo_origin
+        self._tuned = threading.local()
+        #: Bumped after every commit (and the in-memory state it changes): a reply computed
+        #: while it had a given value is exact for as long as it keeps it.
+        self.generation = 0
+        #: Each object's JSON as the map ("f", id) and the lists ("o", id) show it:
+        #: (geo origin they were built for, key → (sightings, JSON)). Every change to an
+        #: object adds a sighting, so a text whose sightings match the row is that row's.
+        self._kept: tuple[GeoOrigin | None, dict[tuple[str, int], tuple[int, str]]] = (None, {})
         self._load_state()
 
     # --- connections ------------------------------------------------------------------
 
     def _reader(self) -> sqlite3.Connection:
-        return self._db.reader()
+        conn = self._db.reader()
+        if not getattr(self._tuned, "done", False):
+            # Queries read objects scattered over the file (the newest are updated in
+            # place): through the default 2 MiB page cache, each read a syscall and a copy
+            # (measured: 8.7 ms for the map's 500 ids in a 200 m box at 100k reports, 1.8 ms
+            # mapped). Mapping the file serves them from the OS page cache, shared by all.
+            conn.execute(f"PRAGMA mmap_size={_READER_MMAP}")
+            self._tuned.done = True
+        return conn
 
     def close(self) -> None:
         """Close every connection (a WAL checkpoint happens on the writer's close)."""
@@ -242,6 +270,7 @@ class Store:
                 (self.merge_m, self.merge_m))
             self._w.execute("INSERT OR REPLACE INTO meta VALUES ('merge_m', ?)", (repr(self.merge_m),))
             self._w.execute("COMMIT")
+            self.generation += 1
 
     # --- ingest -----------------------------------------------------------------------
 
@@ -260,11 +289,12 @@ class Store:
                 if w.in_transaction:
                     w.execute("ROLLBACK")
                 raise
-        self._counters.update(batch.counters)
-        for kind, ext in batch.extents.items():
-            self._extents[kind] = ext
-        if batch.geo is not None and self.geo is None:
-            self.geo = batch.geo
+            self._counters.update(batch.counters)
+            for kind, ext in batch.extents.items():
+                self._extents[kind] = ext
+            if batch.geo is not None and self.geo is None:
+                self.geo = batch.geo
+            self.generation += 1
         return out
 
     def _position(self, r: Report, batch: _Batch) -> tuple[float, float, float] | None:
@@ -477,7 +507,8 @@ class Store:
                 if w.in_transaction:
                     w.execute("ROLLBACK")
                 raise
-        self._counters.update(batch.counters)
+            self._counters.update(batch.counters)
+            self.generation += 1
         return kinds
 
     def known_robots(self) -> list[str]:
@@ -487,6 +518,25 @@ class Store:
 
     def objects(self, query: str, p: Params) -> list[dict[str, Any]]:
         """Victims, obstacles, openings, areas or hazards, last seen first (``limit`` rows)."""
+        geo = self.geo
+        return [self._object(row, geo) for row in self._object_rows(query, p)]
+
+    def objects_json(self, query: str, p: Params) -> list[str]:
+        """:meth:`objects` as compact JSON texts (as replies have them), each one kept until
+        its object changes: a list reply after a commit re-encodes only what changed."""
+        geo = self.geo
+        kept = self._kept_for(geo)
+        out = []
+        for row in self._object_rows(query, p):
+            key, sightings = ("o", row[0]), row[8]
+            hit = kept.get(key)
+            if hit is None or hit[0] != sightings:
+                hit = (sightings, compact(self._object(row, geo)))
+                kept[key] = hit
+            out.append(hit[1])
+        return out
+
+    def _object_rows(self, query: str, p: Params) -> list[tuple[Any, ...]]:
         kind = OBJECT_QUERIES[query]
         where, args = ["o.kind = ?"], [kind]
         if p.kind is not None:
@@ -505,7 +555,16 @@ class Store:
         self._bbox_filter(p, where, args)
         sql = (f"SELECT {_OBJECT_COLS} FROM {frm} WHERE {' AND '.join(where)} "
                f"ORDER BY {seen} DESC LIMIT ?")
-        return [self._object(row) for row in self._reader().execute(sql, (*args, p.limit))]
+        return self._reader().execute(sql, (*args, p.limit)).fetchall()
+
+    def _kept_for(self, geo: GeoOrigin | None) -> dict[tuple[str, int], tuple[int, str]]:
+        """The kept JSON texts, emptied when the origin (so every coordinate) changed or
+        they grew past ``_MAX_KEPT``."""
+        built_for, kept = self._kept
+        if built_for != geo or len(kept) > _MAX_KEPT:
+            kept = {}
+            self._kept = (geo, kept)
+        return kept
 
     def _plan(self, kind: str | None, p: Params, scan: str) -> str:
         """Scan ``scan`` newest first until ``limit`` rows match, or read the bbox's cells?
@@ -546,7 +605,8 @@ class Store:
         where.append(f"{prefix}x BETWEEN ? AND ? AND {prefix}y BETWEEN ? AND ?")
         args += [x0, x1, y0, y1]
 
-    def _object(self, row: Sequence[Any]) -> dict[str, Any]:
+    @staticmethod
+    def _object(row: Sequence[Any], geo: GeoOrigin | None) -> dict[str, Any]:
         (oid, kind, label, x, y, z, conf, last_conf, sightings, robots, first, last, state,
          width, passable, description, best, last_report) = row
         out: dict[str, Any] = {
@@ -555,8 +615,8 @@ class Store:
             "confidence": conf, "last_confidence": last_conf, "sightings": sightings,
             "robots": robots.split(","), "first_seen": first, "last_seen": last,
         }
-        if self.geo is not None and x is not None:
-            lat, lon = self.geo.to_geo(x, y)
+        if geo is not None and x is not None:
+            lat, lon = geo.to_geo(x, y)
             out["latitude"], out["longitude"] = round(lat, 8), round(lon, 8)
         if state is not None:
             out["state"] = state
@@ -636,9 +696,11 @@ class Store:
 
         With a geographic origin, coordinates are [longitude, latitude, z] (RFC 7946);
         without one they are site-frame [x, y, z] metres and ``crs`` says so. Properties are
-        what a map draws; the per-kind keys give the rest. Each feature is built by SQLite's
-        JSON functions, which is twice as fast as building dicts and ``json.dumps``.
+        what a map draws; the per-kind keys give the rest. Features are built by SQLite's
+        JSON functions (twice as fast as dicts and ``json.dumps``) and kept: a reply reads
+        the ids of the objects it shows and builds only the Features of those that changed.
         """
+        geo = self.geo
         where, args = ["o.x IS NOT NULL"], []
         if p.kind is not None:
             where.append("o.kind = ?")
@@ -648,28 +710,60 @@ class Store:
             args.append(p.robot)
         self._time_filter("o.last_seen", p, where, args)
         self._bbox_filter(p, where, args)
-        index = "INDEXED BY " + self._plan(p.kind, p, "objects_seen" if p.kind else "objects_all")
+        # objects_map holds what the ids and a bbox need: a reply after a commit (when the
+        # readers' page cache starts empty) reads its pages, not those of 2,000 rows
+        index = self._plan(p.kind, p, "objects_seen" if p.kind else "objects_map")
         head: dict[str, Any] = {"type": "FeatureCollection"}
-        if self.geo is None:
-            coords, coord_args = "round(o.x, 3), round(o.y, 3)", []
+        if geo is None:
             head["crs"] = {"type": "name", "properties": {
                 "name": "sarbot:site",
                 "note": "no geographic origin known: coordinates are site-frame x, y, z metres "
                         "(set geo_origin in the center settings, or send reports with "
                         "latitude/longitude)"}}
         else:
-            lat0, dlat, lon0, dlon = self.geo.linear()
+            head["geo_origin"] = [geo.lat, geo.lon]
+        conn = self._reader()
+        conn.execute("BEGIN")  # one snapshot for the ids and the Features built for them
+        try:
+            rows = conn.execute(
+                f"SELECT o.id, o.sightings FROM objects o INDEXED BY {index} "
+                f"WHERE {' AND '.join(where)} ORDER BY o.last_seen DESC LIMIT ?",
+                (*args, p.limit + 1)).fetchall()
+            features = self._features_of(conn, geo, rows[:p.limit])
+        finally:
+            conn.execute("COMMIT")
+        head.update(limit=p.limit, more=len(rows) > p.limit)
+        return f'{{"features":[{",".join(features)}],{json.dumps(head, separators=(",", ":"))[1:]}'
+
+    def _features_of(self, conn: sqlite3.Connection, geo: GeoOrigin | None,
+                     rows: list[tuple[int, int]]) -> list[str]:
+        """The Feature JSON of each (id, sightings) row: kept ones, the others built now."""
+        kept = self._kept_for(geo)
+        found: dict[int, str] = {}
+        missing: list[int] = []
+        for oid, n in rows:
+            hit = kept.get(("f", oid))
+            if hit is not None and hit[0] == n:
+                found[oid] = hit[1]
+            else:
+                missing.append(oid)
+        if not missing:
+            return [found[oid] for oid, _ in rows]
+        if geo is None:
+            coords, coord_args = "round(o.x, 3), round(o.y, 3)", []
+        else:
+            lat0, dlat, lon0, dlon = geo.linear()
             lon = "(? + ? * o.x)"
             coords = (f"round(CASE WHEN {lon} > 180 THEN {lon} - 360 WHEN {lon} < -180 "
                       f"THEN {lon} + 360 ELSE {lon} END, 8), round(? + ? * o.y, 8)")
             coord_args = [lon0, dlon] * 5 + [lat0, dlat]
-            head["geo_origin"] = [self.geo.lat, self.geo.lon]
-        rows = self._reader().execute(
-            _FEATURE_SQL.format(coords=coords, index=index, where=" AND ".join(where)),
-            (*coord_args, *args, p.limit + 1)).fetchall()
-        head.update(limit=p.limit, more=len(rows) > p.limit)
-        features = ",".join(f for (f,) in rows[:p.limit])
-        return f'{{"features":[{features}],{json.dumps(head, separators=(",", ":"))[1:]}'
+        for i in range(0, len(missing), _MAX_VARS):
+            chunk = missing[i:i + _MAX_VARS]
+            sql = _FEATURE_SQL.format(coords=coords, ids=",".join("?" * len(chunk)))
+            for oid, n, feature in conn.execute(sql, (*coord_args, *chunk)):
+                found[oid] = feature
+                kept["f", oid] = (n, feature)
+        return [found[oid] for oid, _ in rows]
 
     def map(self, p: Params) -> dict[str, Any]:
         """:meth:`map_json` as a dict (for the msgpack form)."""
@@ -700,6 +794,11 @@ class Store:
     def report_ids(self) -> set[str]:
         """Every stored report id (for tests and audits; reads the whole index)."""
         return {rid for (rid,) in self._reader().execute("SELECT report_id FROM reports")}
+
+
+def compact(value: Any) -> str:
+    """JSON as the center's replies are encoded (compact, no NaN)."""
+    return json.dumps(value, separators=(",", ":"), allow_nan=False)
 
 
 def _label(label: str) -> str:

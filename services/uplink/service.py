@@ -13,10 +13,16 @@ center's liveliness token reappearing ends the backoff at once. An error reply (
 center refused the report or could not store it) retries that report alone, with its own
 capped backoff. Nothing is ever given up.
 
-The subscription is a zenoh *advanced* subscriber with history and recovery: reports a
-caching publisher (``zenoh.ext`` advanced publisher) sent while the uplink was down, or
-that were lost on the way, are fetched again; report ids already in the outbox are
-ignored, so this never duplicates.
+Reports published while the uplink was down are fetched from the caching publishers
+(``zenoh.ext`` advanced publishers, fusion's reports): the uplink watches their liveliness
+tokens (``<key>/@adv/pub/<zid>/<eid>/...``, with history, so publishers already running
+count) and queries each one's cache itself, all of it, after its live subscription is in
+place. zenoh-ext's own history retrieval is not used: in zenoh-ext 1.10 a live sample
+that reaches the advanced subscriber before the cached ones makes it drop every older
+sample of that publisher without a trace (measured: 3 of 12 late joins lost everything
+published before them). Between the live subscription and the cache, every report is
+seen at least once; report ids already in the outbox are ignored, so none is taken
+twice. The subscription keeps zenoh-ext's heartbeat recovery for samples lost later on.
 """
 
 from __future__ import annotations
@@ -42,6 +48,9 @@ from services.uplink.outbox import Outbox
 
 #: Payloads up to this size stay in memory for delivery; larger ones are read back.
 KEEP_IN_MEMORY = 64 * 1024
+#: Liveliness tokens of zenoh-ext advanced publishers' caches under a key expression; the
+#: token's own key is the cache's queryable (zenoh-ext 1.x layout).
+CACHE_TOKENS = "/@adv/pub/**"
 
 
 class UplinkSettings(NodeSettings):
@@ -59,6 +68,8 @@ class UplinkSettings(NodeSettings):
         default=7 * 86400.0, ge=0, description="remember delivered report ids this long")
     history: bool = Field(
         default=True, description="fetch reports missed while down from caching publishers")
+    history_timeout_s: float = Field(
+        default=10.0, gt=0, description="wait this long for a publisher's cache to answer")
 
     def outbox(self) -> Path:
         return self.outbox_path or Path(f".sarbot/outbox-{self.robot_id}.db")
@@ -121,13 +132,13 @@ class Uplink:
                                           daemon=True) for i in range(settings.max_in_flight)]
         for t in (self._writer, *self._senders):
             t.start()
-        history = recovery = None
-        if settings.history:
-            history = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_samples=100_000)
-            recovery = zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True)
+        reports = keys.reports(settings.robot_id)
         self._sub = zenoh.ext.declare_advanced_subscriber(
-            node.session, keys.reports(settings.robot_id), self._on_sample,
-            history=history, recovery=recovery, subscriber_detection=True)
+            node.session, reports, self._on_sample,
+            recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
+            subscriber_detection=True)
+        if settings.history:  # after the subscription: a report is in a cache or arrives live
+            node.watch_liveliness(reports + CACHE_TOKENS, self._fetch_cache, history=True)
         node.watch_liveliness(keys.center_alive("center"), self._on_center, history=True)
 
     def _item(self, seq: int, report_id: str, payload: bytes | None) -> _Item:
@@ -153,9 +164,37 @@ class Uplink:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread: copy and hand over
         if sample.kind == zenoh.SampleKind.PUT:
-            with self._cond:
-                self._incoming.append(sample.payload.to_bytes())
-                self._cond.notify_all()
+            self._take(sample.payload.to_bytes())
+
+    def _take(self, payload: bytes) -> None:
+        with self._cond:
+            self._incoming.append(payload)
+            self._cond.notify_all()
+
+    def _fetch_cache(self, token: str, alive: bool) -> None:
+        """Take every report a caching publisher holds: it has just appeared, or we have.
+
+        Runs on the liveliness watch's thread, one publisher at a time. Replies carry the
+        reports' own keys, hence ``ReplyKeyExpr.ANY``.
+        """
+        if not alive or self._stop.is_set():
+            return
+        wanted = zenoh.KeyExpr(keys.reports(self.settings.robot_id))
+        n = 0
+        try:
+            replies = self.node.session.get(
+                token, consolidation=zenoh.ConsolidationMode.NONE,
+                accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=self.settings.history_timeout_s)
+            for reply in replies:
+                sample = reply.ok
+                if (sample is not None and sample.kind == zenoh.SampleKind.PUT
+                        and wanted.intersects(sample.key_expr)):
+                    self._take(sample.payload.to_bytes())
+                    n += 1
+        except zenoh.ZError as exc:  # the publisher went away meanwhile: so did its cache
+            self.log.warning("cache_fetch_failed", publisher=token, error=str(exc))
+        self.node.count("cache_fetched", n)
+        self.log.info("cache_fetched", publisher=token, reports=n)
 
     def _write_loop(self) -> None:
         """The only writer of the outbox: new reports first, then delivery outcomes."""

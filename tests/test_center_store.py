@@ -22,11 +22,11 @@ _n = 0
 
 
 def report(kind: str = "victim", pos: tuple[float, float, float] | None = (1.0, 2.0, 0.0),
-           robot: str = "r1", rid: str | None = None, **kw: Any) -> Report:
+           robot: str = "r1", rid: str | None = None, stamp: float = T0, **kw: Any) -> Report:
     global _n
     _n += 1
-    return Report(header=Header(stamp=T0, robot_id=robot), report_id=rid or f"{robot}-test-{_n:06d}",
-                  kind=kind, position_site=pos, **kw)
+    return Report(header=Header(stamp=stamp, robot_id=robot),
+                  report_id=rid or f"{robot}-test-{_n:06d}", kind=kind, position_site=pos, **kw)
 
 
 @pytest.fixture
@@ -120,6 +120,37 @@ def test_an_opening_keeps_its_latest_state_and_changes_are_incidents(store: Stor
     changes = store.incidents(q(kind="opening_changed"))
     assert len(changes) == 1 and "OPEN → CLOSED" in changes[0]["summary"]
     assert changes[0]["robot"] == "r2"
+
+
+def test_an_opening_state_seen_earlier_but_delivered_later_does_not_overwrite(store: Store) -> None:
+    """Reports recovered from a cache or retried arrive out of order: the robots' clocks,
+    not the arrival, say which state is the latest."""
+    store.ingest([report("opening", pos=(5, 5, 0), label="door", state="OPEN", width=0.9,
+                         stamp=T0 + 10, details={"passable": True})], now=T0 + 11)
+    store.ingest([report("opening", pos=(5.1, 5, 0), label="door", state="CLOSED", width=0.7,
+                         stamp=T0 + 5, details={"passable": False})], now=T0 + 12)
+    (door,) = store.objects("openings", q())
+    assert door["state"] == "OPEN" and door["passable"] is True and door["width"] == 0.9
+    assert door["sightings"] == 2
+    assert store.incidents(q(kind="opening_changed")) == []
+    store.ingest([report("opening", pos=(5, 5.1, 0), label="door", state="CLOSED",
+                         stamp=T0 + 20)], now=T0 + 21)
+    (door,) = store.objects("openings", q())
+    assert door["state"] == "CLOSED"
+    assert len(store.incidents(q(kind="opening_changed"))) == 1
+
+
+def test_a_store_from_before_opening_stamps_opens_and_keeps_its_data(tmp_path: Path) -> None:
+    s = Store(tmp_path / "c.db")
+    s.ingest([report("opening", pos=(5, 5, 0), label="door", state="OPEN")], now=T0)
+    s.close()
+    with sqlite3.connect(tmp_path / "c.db") as db:
+        db.execute("ALTER TABLE objects DROP COLUMN state_stamp")
+    again = Store(tmp_path / "c.db")
+    again.ingest([report("opening", pos=(5, 5, 0), label="door", state="CLOSED")], now=T0 + 1)
+    (door,) = again.objects("openings", q())
+    assert door["state"] == "CLOSED" and door["sightings"] == 2
+    again.close()
 
 
 def test_robot_online_state_from_liveliness(store: Store) -> None:

@@ -100,7 +100,8 @@ CREATE TABLE IF NOT EXISTS objects (
     state TEXT, width REAL, passable INTEGER,
     description TEXT NOT NULL,
     best_report TEXT NOT NULL,
-    last_report TEXT NOT NULL
+    last_report TEXT NOT NULL,
+    state_stamp REAL
 );
 CREATE INDEX IF NOT EXISTS objects_seen ON objects (kind, last_seen);
 CREATE INDEX IF NOT EXISTS objects_label ON objects (kind, label, last_seen);
@@ -214,6 +215,10 @@ class Store:
         self._wlock = threading.Lock()
         self._w = self._db.writer
         self._w.executescript(_SCHEMA)
+        columns = {row[1] for row in self._w.execute("PRAGMA table_info(objects)")}
+        if "state_stamp" not in columns:  # a store written before openings kept their stamp
+            self._w.execute("ALTER TABLE objects ADD COLUMN state_stamp REAL")
+            self._w.commit()
         self._configured_geo = geo_origin
         self._tuned = threading.local()
         #: Bumped after every commit (and the in-memory state it changes): a reply computed
@@ -342,7 +347,8 @@ class Store:
         cx, cy = math.floor(pos[0] / self.merge_m), math.floor(pos[1] / self.merge_m)
         best, best_d = None, self.merge_m
         for row in self._w.execute(
-            "SELECT id, x, y, z, w, confidence, sightings, robots, state, passable, label "
+            "SELECT id, x, y, z, w, confidence, sightings, robots, state, passable, label, "
+            "state_stamp "
             "FROM objects INDEXED BY objects_xy "
             "WHERE cx BETWEEN ? AND ? AND cy BETWEEN ? AND ? AND kind = ? AND grp = ?",
             (cx - 1, cx + 1, cy - 1, cy + 1, kind, grp),
@@ -371,11 +377,11 @@ class Store:
             cur = w.execute(
                 "INSERT INTO objects (kind, grp, label, x, y, z, w, cx, cy, confidence, "
                 "last_confidence, sightings, robots, first_seen, last_seen, state, width, "
-                "passable, description, best_report, last_report) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 1, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "passable, description, best_report, last_report, state_stamp) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, 1, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (r.kind, grp, r.label, x, y, z, weight, cx, cy, r.confidence, r.confidence,
                  robot, now, now, r.state, r.width, passable_i, r.description, r.report_id,
-                 r.report_id),
+                 r.report_id, r.header.stamp),
             )
             object_id = int(cur.lastrowid or 0)
             batch.counters[f"objects.{r.kind}"] += 1
@@ -383,7 +389,10 @@ class Store:
                            f"{r.kind} #{object_id}{_label(r.label)} found by {robot}"
                            f"{_at(pos)}, confidence {r.confidence:.2f}", batch)
         else:
-            object_id, ox, oy, oz, ow, best, sightings, robots, state, old_pass, label = row
+            object_id, ox, oy, oz, ow, best, sightings, robots, state, old_pass, label, seen = row
+            # an opening's state is the one seen last by the robots' clocks, not the one that
+            # arrived last: recovered and retried reports come late, and out of order
+            newer = seen is None or r.header.stamp >= seen
             assert pos is not None
             nw = ow + weight
             x, y, z = ((ox * ow + pos[0] * weight) / nw, (oy * ow + pos[1] * weight) / nw,
@@ -395,18 +404,21 @@ class Store:
             w.execute(
                 "UPDATE objects SET x = ?, y = ?, z = ?, w = ?, cx = ?, cy = ?, "
                 "confidence = max(confidence, ?), last_confidence = ?, sightings = sightings + 1, "
-                "robots = ?, last_seen = ?, state = coalesce(?, state), width = coalesce(?, width), "
-                "passable = coalesce(?, passable), label = CASE WHEN ? THEN ? ELSE label END, "
+                "robots = ?, last_seen = ?, state = CASE WHEN ? THEN coalesce(?, state) ELSE state END, "
+                "width = CASE WHEN ? THEN coalesce(?, width) ELSE width END, "
+                "passable = CASE WHEN ? THEN coalesce(?, passable) ELSE passable END, "
+                "state_stamp = CASE WHEN ? THEN ? ELSE state_stamp END, "
+                "label = CASE WHEN ? THEN ? ELSE label END, "
                 "description = CASE WHEN ? != '' THEN ? ELSE description END, "
                 "best_report = CASE WHEN ? THEN ? ELSE best_report END, last_report = ? "
                 "WHERE id = ?",
                 (x, y, z, nw, math.floor(x / self.merge_m), math.floor(y / self.merge_m),
-                 r.confidence, r.confidence, ",".join(names), now, r.state, r.width, passable_i,
-                 better and bool(r.label), r.label, r.description, r.description, better,
-                 r.report_id, r.report_id, object_id),
+                 r.confidence, r.confidence, ",".join(names), now, newer, r.state, newer, r.width,
+                 newer, passable_i, newer, r.header.stamp, better and bool(r.label), r.label,
+                 r.description, r.description, better, r.report_id, r.report_id, object_id),
             )
-            changed = (r.state is not None and state is not None and r.state != state) or (
-                passable_i is not None and old_pass is not None and passable_i != old_pass)
+            changed = newer and ((r.state is not None and state is not None and r.state != state) or (
+                passable_i is not None and old_pass is not None and passable_i != old_pass))
             if r.kind == "opening" and changed:
                 what = f"{state} → {r.state}" if r.state != state else (
                     "passable" if passable_i else "not passable")

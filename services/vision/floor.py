@@ -145,23 +145,34 @@ class FloorPlane:
               ) -> tuple[np.ndarray, np.ndarray]:
         """The robot's way ahead on the floor: distances (m, S) and the working-pixel
         (u, v) of ``robot_width_m``-wide rows of samples at them (S×9×2, NaN out of view)."""
-        n = self.normal
-        forward = np.array([0.0, 0.0, 1.0]) - n[2] * n  # optical axis along the floor
-        forward /= np.linalg.norm(forward)
-        side = np.cross(n, forward)
-        dist = np.arange(step, config.ahead_m + config.robot_width_m / 2 + 1e-9, step)
-        across = np.linspace(-config.robot_width_m / 2, config.robot_width_m / 2, 9)
-        xyz = (-self.d * n + dist[:, None, None] * forward
-               + across[None, :, None] * side)
-        uvw = xyz @ self.K.T
-        w, h = _work_size(*image_size, config)
-        sx, sy = w / image_size[0], h / image_size[1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            uv = uvw[..., :2] / uvw[..., 2:]
-        uv = np.stack([(uv[..., 0] + 0.5) * sx - 0.5, (uv[..., 1] + 0.5) * sy - 0.5], axis=-1)
-        inside = ((uvw[..., 2] > 1e-3) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1)
-                  & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1))
-        return dist, np.where(inside[..., None], uv, np.nan)
+        return _strip(tuple(self.normal), self.d, tuple(self.K.ravel()), image_size,
+                      _work_size(*image_size, config), config.robot_width_m, config.ahead_m, step)
+
+
+@lru_cache(maxsize=8)
+def _strip(normal: tuple[float, ...], d: float, k: tuple[float, ...], image_size: tuple[int, int],
+           work: tuple[int, int], robot_width: float, ahead: float, step: float
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Cached, as :func:`_prior`."""
+    n, K = np.asarray(normal), np.reshape(k, (3, 3))
+    forward = np.array([0.0, 0.0, 1.0]) - n[2] * n  # optical axis along the floor
+    forward /= np.linalg.norm(forward)
+    side = np.cross(n, forward)
+    dist = np.arange(step, ahead + robot_width / 2 + 1e-9, step)
+    across = np.linspace(-robot_width / 2, robot_width / 2, 9)
+    xyz = -d * n + dist[:, None, None] * forward + across[None, :, None] * side
+    uvw = xyz @ K.T
+    w, h = work
+    sx, sy = w / image_size[0], h / image_size[1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvw[..., :2] / uvw[..., 2:]
+    uv = np.stack([(uv[..., 0] + 0.5) * sx - 0.5, (uv[..., 1] + 0.5) * sy - 0.5], axis=-1)
+    inside = ((uvw[..., 2] > 1e-3) & (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1)
+              & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1))
+    uv = np.where(inside[..., None], uv, np.nan)
+    dist.setflags(write=False)
+    uv.setflags(write=False)
+    return dist, uv
 
 
 @lru_cache(maxsize=8)
@@ -217,46 +228,52 @@ def _work_size(width: int, height: int, config: FloorConfig) -> tuple[int, int]:
 def _component_touching(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
     """The connected components of ``mask`` that overlap ``seed`` (both uint8 0/255)."""
     n, labels = cv2.connectedComponents(mask, connectivity=4)
-    if n <= 1:
-        return np.zeros_like(mask)
-    hit = np.unique(labels[(seed > 0) & (mask > 0)])
-    hit = hit[hit > 0]
-    return np.where(np.isin(labels, hit), 255, 0).astype(np.uint8)
+    keep = np.zeros(n, np.uint8)  # a lookup table label → 0/255 (no full-frame isin)
+    keep[labels[cv2.bitwise_and(seed, mask) > 0]] = 255
+    keep[0] = 0
+    return keep[labels]
 
 
 @dataclass(frozen=True)
 class Colours:
-    """Per-pixel colour of a working-resolution frame: chromaticity and brightness."""
+    """A working-resolution frame's colour, blurred: float32 (B+1, G+1, R+1), on which the
+    chromaticity (r, g = R, G over R+G+B) and the brightness (R+G+B) are tested."""
 
-    r: np.ndarray  # R / (R+G+B)
-    g: np.ndarray  # G / (R+G+B)
-    level: np.ndarray  # R+G+B
+    bgr: np.ndarray
 
     @classmethod
     def of(cls, small_bgr: np.ndarray) -> Colours:
-        f = cv2.GaussianBlur(small_bgr, (3, 3), 0).astype(np.float32) + 1.0
+        f = cv2.GaussianBlur(small_bgr, (3, 3), 0)
         if f.ndim == 2:
-            f = np.repeat(f[..., None], 3, axis=2)
-        total = f.sum(axis=2)
-        return cls(f[..., 2] / total, f[..., 1] / total, total)
+            f = cv2.cvtColor(f, cv2.COLOR_GRAY2BGR)
+        bgr = f.astype(np.float32)
+        bgr += 1.0
+        return cls(bgr)
 
     def like(self, pick: np.ndarray, config: FloorConfig) -> np.ndarray:
-        """Pixels whose colour is that of the pixels ``pick`` (bool): Mahalanobis distance
-        of the chromaticity to theirs (robust to a minority of other pixels among them,
-        e.g. debris on the seed), and brightness within ``intensity_range`` of theirs."""
-        samples = np.stack([self.r[pick], self.g[pick]], axis=1)
+        """Pixels (uint8 0/255) whose colour is that of the pixels ``pick`` (bool):
+        Mahalanobis distance of the chromaticity to theirs (robust to a minority of other
+        pixels among them, e.g. debris on the seed), and brightness within
+        ``intensity_range`` of theirs."""
+        px = self.bgr[pick].astype(np.float64)
+        total = px.sum(axis=1)
+        samples = px[:, [2, 1]] / total[:, None]
         median = np.median(samples, axis=0)
         spread = np.abs(samples - median).max(axis=1)
         typical = samples[spread <= 3 * 1.4826 * np.median(spread) + config.chroma_noise]
-        mean = typical.mean(axis=0)
+        mr, mg = typical.mean(axis=0)
         noise = np.eye(2) * config.chroma_noise**2
         cov = (np.cov(typical.T) if len(typical) > 2 else np.zeros((2, 2))) + noise
-        inv = np.linalg.inv(cov)
-        dr, dg = self.r - mean[0], self.g - mean[1]
-        dist2 = inv[0, 0] * dr * dr + 2 * inv[0, 1] * dr * dg + inv[1, 1] * dg * dg
-        level = float(np.median(self.level[pick]))
+        whiten = np.linalg.cholesky(np.linalg.inv(cov)).T / config.color_distance
+        # (r − r̄, g − ḡ)·S is linear in (B, G, R), so is its whitened form y: one
+        # cv2.transform gives (y, S), and the distance is within bounds where |y| ≤ S
+        rg = np.array([[-mr, -mr, 1 - mr], [-mg, 1 - mg, -mg]])
+        m = np.vstack([whiten @ rg, np.ones(3)]).astype(np.float32)  # (a float64 one is slow)
+        y1, y2, level = (cv2.transform(self.bgr, m[i : i + 1]) for i in range(3))
+        seed_level = float(np.median(total))
         lo, hi = config.intensity_range
-        return (dist2 <= config.color_distance**2) & (self.level >= lo * level) & (self.level <= hi * level)
+        near = cv2.compare(cv2.magnitude(y1, y2), level, cv2.CMP_LE)
+        return cv2.bitwise_and(near, cv2.inRange(level, lo * seed_level, hi * seed_level))
 
 
 def segment_floor(small_bgr: np.ndarray, config: FloorConfig | None = None,
@@ -279,8 +296,7 @@ def segment_floor(small_bgr: np.ndarray, config: FloorConfig | None = None,
     if not base.any():
         return out
     similar = Colours.of(small_bgr[r0:]).like(base > 0, c)
-    candidate = cv2.morphologyEx(np.where(similar, 255, 0).astype(np.uint8) & inside,
-                                 cv2.MORPH_OPEN, _kernel(3))
+    candidate = cv2.morphologyEx(cv2.bitwise_and(similar, inside), cv2.MORPH_OPEN, _kernel(3))
     seeds = base if seed is None else base | (seed[r0:] & inside)
     out[r0:] = cv2.morphologyEx(_component_touching(candidate, seeds), cv2.MORPH_CLOSE, _kernel(3))
     return out
@@ -326,17 +342,18 @@ class Shape:
 def classify_shape(mask: np.ndarray, config: FloorConfig | None = None) -> Shape:
     """Accessible when the floor is tall enough and narrows upward like a corridor."""
     c = config or FloorConfig()
-    h = mask.shape[0]
-    rows = np.where(mask.any(axis=1))[0]
-    if mask.mean() / 255.0 < c.min_floor_fraction or len(rows) < 4:
+    h, w = mask.shape
+    rows = np.flatnonzero(mask.any(axis=1))
+    if cv2.countNonZero(mask) / mask.size < c.min_floor_fraction or len(rows) < 4:
         return Shape(False, "none", 0.9, 0.0, 0.0)
     top, bottom = int(rows[0]), int(rows[-1])
-    on = mask > 0
-    w = mask.shape[1]
-    extent = np.where(on.any(axis=1), w - np.argmax(on[:, ::-1], axis=1) - np.argmax(on, axis=1), 0)
     band = max(1, (bottom - top + 1) // 10)
-    taper = float(np.median(extent[top : top + band]) / max(1.0, np.median(extent[bottom - band + 1 :
-                                                                             bottom + 1])))
+
+    def extent(on: np.ndarray) -> float:  # median width of a band of rows (0 where empty)
+        width = np.where(on.any(axis=1), w - np.argmax(on[:, ::-1], axis=1) - np.argmax(on, axis=1), 0)
+        return float(np.median(width))
+
+    taper = extent(mask[top : top + band] > 0) / max(1.0, extent(mask[bottom - band + 1 : bottom + 1] > 0))
     height_fraction = (bottom - top + 1) / h
     tall = height_fraction >= c.min_height_fraction
     narrowing = taper <= c.max_taper
@@ -374,11 +391,14 @@ def _segments(gray: np.ndarray, min_length: float) -> np.ndarray:
     return seg[length >= min_length]
 
 
+_SAMPLES = np.linspace(0.0, 1.0, 9)  # along a segment, for _touching
+
+
 def _touching(segments: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """Mask of the segments with any of their points (sampled) inside ``mask``."""
     if len(segments) == 0:
         return np.zeros(0, bool)
-    t = np.linspace(0.0, 1.0, 9)
+    t = _SAMPLES
     xs = segments[:, None, 0] + (segments[:, None, 2] - segments[:, None, 0]) * t
     ys = segments[:, None, 1] + (segments[:, None, 3] - segments[:, None, 1]) * t
     h, w = mask.shape
@@ -391,67 +411,53 @@ def _wall_line(points: np.ndarray, vanishing: tuple[float, float], config: Floor
                ) -> np.ndarray | None:
     """The base of one side's wall: the outermost line from (near) the vanishing point
     along which at least ``min_wall_support`` of the floor's boundary ``points`` (that
-    side's, N×2) lie, over ``min_wall_length``; refitted to those points, as
-    (vx, vy, x0, y0) (cv2.fitLine). None if there is none."""
+    side's, N×2) lie, in straight stretches spanning ``min_wall_length``; refitted to
+    those points, as (vx, vy, x0, y0) (cv2.fitLine). None if there is none.
+
+    The lines through 60 of the points are scored at once: the points sorted by their
+    distance from the vanishing point, each line's stretches are the runs of its points
+    in that order without a step over ``wall_gap`` (a wall's base, broken by doorways);
+    runs shorter than ``wall_piece`` only cross the line."""
     d = points - np.asarray(vanishing)
-    keep = (d[:, 1] > 0) & (np.hypot(d[:, 0], d[:, 1]) >= config.wall_from_vanishing)
-    d, p = d[keep], points[keep]
+    r = np.hypot(d[:, 0], d[:, 1])
+    keep = (d[:, 1] > 0) & (r >= config.wall_from_vanishing)
+    d, p, r = d[keep], points[keep], r[keep]
     if len(d) < config.min_wall_support:
         return None
-    candidates = np.arange(0, len(d), max(1, len(d) // 60))  # lines through 60 of them
-    angle = np.arctan2(np.abs(d[:, 0]), d[:, 1])
-    r = np.hypot(d[:, 0], d[:, 1])
-    # distance (px) of every point from the line through the vanishing point at each angle
-    near = np.abs(r[None, :] * np.sin(angle[None, :] - angle[candidates, None])) <= config.wall_tolerance
-    support = np.zeros(len(candidates), int)
-    span = np.where(near, r[None, :], 0).max(axis=1) - np.where(near, r[None, :], np.inf).min(axis=1)
-    hopeful = (np.count_nonzero(near, axis=1) >= config.min_wall_support) & (span >= config.min_wall_length)
-    outermost = None
-    for i in np.flatnonzero(hopeful)[np.argsort(-angle[candidates[hopeful]])]:  # outermost first
-        if outermost is not None and angle[candidates[i]] < outermost - config.wall_spread:
-            break
-        starts, ends = _stretches(np.sort(r[near[i]]), config.wall_gap, config.wall_piece)
-        count = int(np.count_nonzero(_within(r[near[i]], starts, ends)))
-        if (count >= config.min_wall_support and len(starts)
-                and ends[-1] - starts[0] >= config.min_wall_length):
-            support[i] = count
-            outermost = angle[candidates[i]] if outermost is None else outermost
-    if outermost is None:
+    lines = np.arctan2(np.abs(d[:: max(1, len(d) // 60), 0]), d[:: max(1, len(d) // 60), 1])
+    order = np.argsort(r, kind="stable")
+    along_all = r[order]
+    # distance (px) of every point from every line through the vanishing point (one side:
+    # |x| folds the angle, as the side's points all lie to one side of the vanishing point)
+    near = np.abs(np.abs(d[order, 0]) * np.cos(lines)[:, None]
+                  - d[order, 1] * np.sin(lines)[:, None]) <= config.wall_tolerance
+    line, point = np.nonzero(near)  # row-major: every line's points by distance
+    along = along_all[point]
+    new = np.ones(len(line), bool)
+    new[1:] = (line[1:] != line[:-1]) | (np.diff(along) > config.wall_gap)
+    first = np.flatnonzero(new)
+    last = np.append(first[1:] - 1, len(line) - 1)
+    long = along[last] - along[first] >= config.wall_piece
+    first, last = first[long], last[long]
+    of = line[first]
+    support = np.bincount(of, weights=last - first + 1, minlength=len(lines))
+    start = np.full(len(lines), np.inf)
+    end = np.full(len(lines), -np.inf)
+    np.minimum.at(start, of, along[first])
+    np.maximum.at(end, of, along[last])
+    qualified = (support >= config.min_wall_support) & (end - start >= config.min_wall_length)
+    if not qualified.any():
         return None
-    best = int(np.argmax(support))  # the best fit among the outermost lines (lines a little
-    # further out still pass within the tolerance of the base's pixels near the vanishing point)
-    starts, ends = _stretches(np.sort(r[near[best]]), config.wall_gap, config.wall_piece)
-    on = near[best] & _within(r, starts, ends)
+    # the best fit among the outermost lines (lines a little further out still pass within
+    # the tolerance of the base's pixels near the vanishing point)
+    outermost = lines[qualified].max()
+    best = int(np.argmax(np.where(qualified & (lines >= outermost - config.wall_spread), support, 0)))
+    runs = np.zeros(len(line) + 1, np.int32)
+    np.add.at(runs, first[of == best], 1)
+    np.add.at(runs, last[of == best] + 1, -1)
+    on = np.zeros(len(p), bool)
+    on[order[point[np.cumsum(runs[:-1]) > 0]]] = True  # (in the points' own order)
     return cv2.fitLine(p[on].astype(np.float32), cv2.DIST_L2, 0, 0.01, 0.01).ravel()
-
-
-def _stretches(values: np.ndarray, gap: float, piece: float) -> tuple[np.ndarray, np.ndarray]:
-    """(starts, ends) of the stretches of sorted ``values`` (distances along a line)
-    without a step larger than ``gap`` that are at least ``piece`` long: straight pieces
-    of boundary along the line (a wall's base, broken by doorways), not the few pixels
-    where it crosses one."""
-    if len(values) == 0:
-        return values, values
-    cut = np.flatnonzero(np.diff(values) > gap)
-    starts = values[np.concatenate(([0], cut + 1))]
-    ends = values[np.concatenate((cut, [len(values) - 1]))]
-    long = ends - starts >= piece
-    return starts[long], ends[long]
-
-
-def _within(values: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-    """Which ``values`` fall inside one of the sorted [start, end] stretches."""
-    k = np.searchsorted(starts, values, side="right") - 1
-    return (k >= 0) & (values <= ends[np.maximum(k, 0)]) if len(starts) else np.zeros(len(values), bool)
-
-
-@lru_cache(maxsize=4)
-def _grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column of every working pixel (cached: the same size every frame)."""
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    yy.setflags(write=False)
-    xx.setflags(write=False)
-    return yy, xx
 
 
 def expected_floor(floor: np.ndarray, config: FloorConfig,
@@ -476,23 +482,20 @@ def expected_floor(floor: np.ndarray, config: FloorConfig,
         return out
     vx, vy = vanishing
     inner = points[(points[:, 0] > 0) & (points[:, 0] < w - 1) & (points[:, 1] < h - 1)].astype(np.float64)
-    yy, xx = _grid(h, w)
+    xs, ys = np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32)
     for sign in (-1.0, 1.0):
         line = _wall_line(inner[(inner[:, 0] - vx) * sign >= 0], vanishing, config)
-        if line is None:
+        cols = np.flatnonzero((xs - vx) * sign >= 0)
+        if line is None or len(cols) == 0:
             continue
         dx, dy, x0, y0 = (float(v) for v in line)
-        across = dx * (yy - y0) - dy * (xx - x0)  # signed: which side of the line
         own = dx * (h - 1 - y0) - dy * (vx - x0)  # the robot's own floor is inside
-        half = (xx - vx) * sign >= 0
-        inside = (yy >= vy) & (across * own >= 0)
-        out[half] = np.where(inside[half], 255, 0)
+        half = slice(int(cols[0]), int(cols[-1]) + 1)  # this side's columns
+        below = ys >= vy
+        across = dx * (ys[below, None] - y0) - dy * (xs[None, half] - x0)  # which side of the line
+        out[:, half] = 0
+        out[below, half] = np.where(across * own >= 0, 255, 0).astype(np.uint8)
     return out
-
-
-def _base(comp: np.ndarray, floor: np.ndarray) -> np.ndarray:
-    """The columns in which a blob stands on the floor (a floor pixel right below it)."""
-    return np.flatnonzero(((comp[:-1] > 0) & (floor[1:] > 0)).any(axis=0))
 
 
 def find_obstacles(
@@ -509,57 +512,76 @@ def find_obstacles(
     """
     c = config or FloorConfig()
     h, w = floor.shape
-    extent = expected_floor(floor, c, vanishing)
-    evidence = cv2.morphologyEx(extent & ~floor, cv2.MORPH_OPEN, _kernel(3))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
-    # where the floor ends only because the prior's range does, nothing stands
-    standing = labels * (prior > 0) if prior is not None else labels
-    seeds = []
-    for k in range(1, n):
-        x, y, bw, bh, area = (int(v) for v in stats[k])
-        window = (slice(y, y + bh + 1), slice(x, x + bw))
-        if area >= c.min_seed and len(_base(standing[window] == k, floor[window])) >= c.min_contact:
-            seeds.append(k)
-    if not seeds:
+    full_extent = expected_floor(floor, c, vanishing)
+    # the masks are worked on the expected floor's box only (with room for the morphology)
+    bx, by, bw, bh = cv2.boundingRect(full_extent)
+    if bw == 0:
         return []
-    evidence = np.where(np.isin(labels, seeds), 255, 0).astype(np.uint8)
+    pad = 12
+    ox, oy = max(0, bx - pad), max(0, by - pad)
+    box = (slice(oy, min(h, by + bh + pad)), slice(ox, min(w, bx + bw + pad)))
+    extent, floor = full_extent[box], floor[box]
+    not_floor = cv2.bitwise_not(floor)
+    evidence = cv2.morphologyEx(cv2.bitwise_and(extent, not_floor), cv2.MORPH_OPEN, _kernel(3))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
+    # the columns in which a blob stands on the floor (a floor pixel right below it); where
+    # the floor ends only because the prior's range does, nothing stands
+    standing = cv2.bitwise_and(evidence[:-1], floor[1:])
+    if prior is not None:
+        standing = cv2.bitwise_and(standing, prior[box][:-1])
+    ys, xs = np.nonzero(standing)
+    cw = labels.shape[1]
+    columns = np.unique(labels[ys, xs].astype(np.int64) * cw + xs)
+    seeds = ((np.bincount(columns // cw, minlength=n) >= c.min_contact)
+             & (stats[:, cv2.CC_STAT_AREA] >= c.min_seed))
+    seeds[0] = False
+    if not seeds.any():
+        return []
+    evidence = np.where(seeds, 255, 0).astype(np.uint8)[labels]
     # LSD only where the evidence is and above it (the segment detector is the costly step)
-    ys, xs = np.nonzero(evidence)
-    pad = 8
-    x0, x1 = max(0, int(xs.min()) - pad), min(w, int(xs.max()) + pad + 1)
-    y1 = min(h, int(ys.max()) + pad + 1)
+    ex, ey, ew, eh = cv2.boundingRect(evidence)
+    x0, x1, y1 = max(0, ox + ex - 8), min(w, ox + ex + ew + 8), min(h, oy + ey + eh + 8)
     segments = _segments(gray[:y1, x0:x1], c.min_segment)
     segments[:, [0, 2]] += x0
-    near = _touching(segments, cv2.dilate(evidence, _kernel(5)))
+    local = segments - np.array([ox, oy, ox, oy], np.float32)  # in the box's pixels
+    near = local[_touching(local, cv2.dilate(evidence, _kernel(5)))]
     drawn = evidence.copy()
-    for sx1, sy1, sx2, sy2 in segments[near]:
-        cv2.line(drawn, (round(sx1), round(sy1)), (round(sx2), round(sy2)), 255, 2)
-    evidence = cv2.bitwise_and(drawn, cv2.dilate(extent, _kernel(5))) & ~floor
+    cv2.polylines(drawn, list(np.rint(near).astype(np.int32).reshape(-1, 2, 2)), False, 255, 2)
+    evidence = cv2.bitwise_and(cv2.bitwise_and(drawn, cv2.dilate(extent, _kernel(5))), not_floor)
     evidence = cv2.morphologyEx(evidence, cv2.MORPH_OPEN, _kernel(c.open_kernel))
     evidence = cv2.morphologyEx(evidence, cv2.MORPH_CLOSE, _kernel(c.close_kernel))
     n, labels, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
+    if n > 1:
+        full = np.zeros((h, w), np.int32)
+        full[box] = labels
+        labels = full
     out = []
     min_area = c.min_obstacle_fraction * h * w
     for k in range(1, n):
         x, y, bw, bh, area = (int(v) for v in stats[k])
+        x, y = x + ox, y + oy
         if area < min_area:
             continue
-        comp = np.where(labels == k, 255, 0).astype(np.uint8)
-        top = _top_point(comp, segments, (x, x + bw))
+        top = _top_point(labels, k, segments, (x, x + bw))
         out.append(((x, int(min(y, top[1])), x + bw, y + bh), top, area))
     return out
 
 
-def _top_point(comp: np.ndarray, segments: np.ndarray, columns: tuple[int, int]) -> tuple[float, float]:
-    """Uppermost characteristic point: the highest end of the segments chained to ``comp``
-    within its columns (or the component's own highest pixel)."""
-    ys, xs = np.nonzero(comp)
-    best = (float(xs[np.argmin(ys)]), float(ys.min()))
+def _top_point(labels: np.ndarray, k: int, segments: np.ndarray, columns: tuple[int, int]
+               ) -> tuple[float, float]:
+    """Uppermost characteristic point: the highest end of the segments chained to
+    component ``k`` of ``labels`` within its columns (or the component's own highest
+    pixel). Works on those columns only (plus what a drawn segment can reach)."""
     margin = max(3, (columns[1] - columns[0]) // 10)
     within = segments[
         (np.minimum(segments[:, 0], segments[:, 2]) >= columns[0] - margin)
         & (np.maximum(segments[:, 0], segments[:, 2]) <= columns[1] + margin)
     ]
+    x0 = max(0, columns[0] - margin - 4)
+    comp = np.where(labels[:, x0 : columns[1] + margin + 4] == k, 255, 0).astype(np.uint8)
+    ys, xs = np.nonzero(comp)
+    best = (float(xs[np.argmin(ys)] + x0), float(ys.min()))
+    within = within - np.array([x0, 0, x0, 0], np.float32)
     reach = cv2.dilate(comp, _kernel(5))
     used = np.zeros(len(within), bool)
     for _ in range(4):  # follow chains of segments upwards
@@ -567,12 +589,11 @@ def _top_point(comp: np.ndarray, segments: np.ndarray, columns: tuple[int, int])
         if not new.any():
             break
         used |= new
-        for x1, y1, x2, y2 in within[new]:
-            cv2.line(reach, (round(x1), round(y1)), (round(x2), round(y2)), 255, 5)
+        cv2.polylines(reach, list(np.rint(within[new]).astype(np.int32).reshape(-1, 2, 2)), False, 255, 5)
     for x1, y1, x2, y2 in within[used]:
         for px, py in ((x1, y1), (x2, y2)):
             if py < best[1]:
-                best = (float(px), float(py))
+                best = (float(px + x0), float(py))
     return best
 
 

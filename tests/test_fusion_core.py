@@ -252,3 +252,57 @@ def test_floor_obstacles_label_clusters_and_alone_only_without_a_3d_scan(fusion:
     camera_only = fusion.fuse(scan3d(1.0, []), detections(1.0, [])).objects  # no 3D scan at all
     assert camera_only is not None and len(camera_only.objects) == 2
     assert all(x.sources == ["camera"] for x in camera_only.objects)
+
+
+LYING = cluster(4.0, -1.0, size=(1.8, 0.5, 0.35), cid=2)  # a person-sized cluster lying on the floor
+#: The share of confidence a lying, unoccluded, well-resolved person shape keeps when no person
+#: box came: COCO's person class seldom finds lying bodies, so their absence says little.
+LYING_FACTOR = 1.0 - (1.0 - 0.6) * 0.3
+
+
+def floor_with(stamp: float, *boxes: tuple[float, float, float, float]) -> FloorAssessment:
+    return FloorAssessment(header=Header(stamp=stamp), image_width=W, image_height=H, accessible=True,
+                           confidence=0.7, floor_fraction=0.4,
+                           obstacles=[FloorObstacle(box=b, top=(b[0], b[1])) for b in boxes])
+
+
+def test_a_floor_obstacle_on_a_lying_person_shape_keeps_it_a_possible_victim(fusion: Fusion) -> None:
+    crate = cluster(6.0, 1.5, size=(1.0, 1.0, 0.8), cid=1)
+    fusion.add_floor(floor_with(1.0, image_box(CAL, LYING), image_box(CAL, crate)))
+    scan = scan3d(1.0, [crate, LYING]).model_copy(update={"n_input_points": 5000})
+    r = fusion.fuse(scan, detections(1.0, []))
+    lidar = Fusion("r1", FusionParams(), CAL).fuse(scan, None)  # the 3D LiDAR alone
+    assert r.objects is not None and lidar.objects is not None
+    box, body = r.objects.objects
+    assert box.label == "floor_obstacle" and box.role == "obstacle"  # no person shape: the floor's label
+    # "something lies on the floor here" is what a lying person is: no evidence against the shape
+    assert body.label == "person_lying" and body.role == "victim" and body.possible_victim
+    assert body.sources == ["camera", "lidar3d"] and body.image_box == pytest.approx(image_box(CAL, LYING))
+    alone = lidar.objects.objects[1]
+    assert body.victim_confidence == pytest.approx(LYING_FACTOR * alone.victim_confidence)
+    assert len(r.objects.objects) == 2  # the floor box was used up by the body, not placed again
+
+
+
+def victim_confidence(fusion: Fusion, clusters: list, which: int) -> tuple[float, float]:
+    """(with a camera that saw no one, without a camera) of cluster ``which``."""
+    seen = fusion.fuse(scan3d(1.0, clusters), detections(1.0, [])).objects
+    blind = Fusion("r1", FusionParams(), CAL).fuse(scan3d(1.0, clusters), None).objects
+    assert seen is not None and blind is not None
+    return seen.objects[which].victim_confidence, blind.objects[which].victim_confidence
+
+
+def test_no_person_box_weighs_by_what_the_camera_could_have_seen(fusion: Fusion) -> None:
+    seen, blind = victim_confidence(fusion, [PERSON], 0)  # standing, whole, near, in the clear
+    assert seen == pytest.approx(0.6 * blind)
+    seen, blind = victim_confidence(fusion, [LYING], 0)
+    assert seen == pytest.approx(LYING_FACTOR * blind)
+    pile = cluster(3.0, 0.5, size=(0.8, 0.8, 1.2), cid=1)  # in front of the person, hiding it
+    seen, blind = victim_confidence(fusion, [PERSON, pile], 0)
+    assert seen == pytest.approx(blind)
+    far = cluster(30.0, 0.0, cid=0)  # ~23 px tall: too small for the detector to be sure of
+    seen, blind = victim_confidence(fusion, [far], 0)
+    assert 0.95 * blind < seen < blind
+    edge = cluster(4.0, 3.15, cid=0)  # partly outside the image's left edge
+    seen, blind = victim_confidence(fusion, [edge], 0)
+    assert 0.6 * blind < seen < blind

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from common.geometry import invert, transform
 from common.messages import (
     Calibration,
+    Cluster,
     Clusters,
     CompressedImage,
     Detection,
@@ -82,6 +83,7 @@ class Observation:
     possible_victim: bool = False
     victim_confidence: float = 0.0
     report_obstacle: bool = False
+    camera_label: bool = False  # the label is the camera's: its track vote counts double
 
 
 @dataclass(frozen=True)
@@ -91,6 +93,10 @@ class _Where:
     position: np.ndarray
     distance: float
     box: OrientedBox
+
+
+#: Sample points per side of an image box for the share of it hidden behind nearer clusters.
+OCCLUSION_GRID = 8
 
 
 #: An opening track's reported width is the median of its last this many widths (in its state).
@@ -206,8 +212,9 @@ class Fusion:
         t_base = assoc.t_base_from(calib, clusters.header.frame_id)
         t_cam = assoc.t_cam_from(calib, clusters.header.frame_id)
         cl = clusters.clusters
-        proj = assoc.project_boxes(assoc.box_corners(cl), calib.P, t_cam, calib.image_width,
-                                   calib.image_height, p.min_depth)
+        corners = assoc.box_corners(cl)
+        proj = assoc.project_boxes(corners, calib.P, t_cam, calib.image_width, calib.image_height,
+                                   p.min_depth)
         self.count("clusters_behind_camera", int(proj.behind.sum()))
         # the detector's boxes first, then vision's floor obstacles for the clusters left over
         objs = [(d, det_boxes[j]) for j, d in enumerate(dets) if d.role not in PLACE_ROLES]
@@ -225,14 +232,25 @@ class Fusion:
         centres = transform(t_base, np.array([c.center for c in cl]).reshape(-1, 3))
         obb = transform(t_base, np.array([c.obb_center for c in cl]).reshape(-1, 3))
         turn = math.atan2(t_base[1, 0], t_base[0, 0])
-        for i, (c, shape) in enumerate(zip(cl, classify_all(cl, p, self._ranges), strict=True)):
+        shapes = classify_all(cl, p, self._ranges)
+        seen = (self.person_detectability(cl, shapes, corners, proj, calib, t_cam) if camera_ok
+                else np.zeros(len(cl)))
+        for i, (c, shape) in enumerate(zip(cl, shapes, strict=True)):
             where = _Where(centres[i], c.range,
                            (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)))
-            if i in by_cluster:
-                j, iou = by_cluster[i]
+            j, iou = by_cluster.get(i, (-1, 0.0))
+            if 0 <= j < n_yolo:
                 obs.append(self._fused(where, objs[j][0], objs[j][1], iou))
+                continue
+            alone = self._lidar_only(where, shape, float(seen[i]))
+            if j < 0:
+                obs.append(alone)
+            elif alone.possible_victim:
+                # a floor obstacle says "something lies on the floor here", as a lying person
+                # does: it corroborates the cluster, it is no evidence against the person shape
+                obs.append(replace(alone, sources=["camera", "lidar3d"], image_box=_box2d(objs[j][1])))
             else:
-                obs.append(self._lidar_only(where, shape, camera_ok and bool(proj.visible[i])))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou))
         matched = {j for j, _ in by_cluster.values()}
         # a floor obstacle no cluster corroborates, where a 3D scan covered the floor, is
         # dropped: vision's floor analysis alone is too noisy (README, measured)
@@ -253,13 +271,16 @@ class Fusion:
             label=d.label, role=d.role, sources=["camera", "lidar3d"], confidence=conf,
             position=where.position, distance=where.distance, box=where.box, image_box=_box2d(box),
             victim_confidence=conf if d.role == "victim" else 0.0, report_obstacle=d.role == "obstacle",
+            camera_label=True,
         )
 
-    def _lidar_only(self, where: _Where, shape: Shape, seen: bool) -> Observation:
-        """A cluster no box explains. Where the camera looked and found no person, a person
-        shape is less likely one: its confidence is scaled by ``unconfirmed_victim_factor``."""
-        flag, vconf = possible_victim(shape, self.params, 1.0 if not seen else
-                                      self.params.unconfirmed_victim_factor)
+    def _lidar_only(self, where: _Where, shape: Shape, detectability: float) -> Observation:
+        """A cluster no detector box explains. That the camera found no person there makes a
+        person shape less likely one only as far as the camera could have found one
+        (:meth:`person_detectability`): its confidence is scaled from 1 (the camera could not
+        have seen a person there) down to ``unconfirmed_victim_factor`` (it surely could)."""
+        factor = 1.0 - (1.0 - self.params.unconfirmed_victim_factor) * detectability
+        flag, vconf = possible_victim(shape, self.params, factor)
         role: Role = "victim" if flag else ("unknown" if shape.label in ("structure", "unknown")
                                             else "obstacle")
         return Observation(
@@ -302,9 +323,32 @@ class Fusion:
                 position=centre, distance=float(np.linalg.norm(pb)),
                 box=(_vec(centre), (0.0, 0.0, 0.0), 0.0), image_box=_box2d(box),
                 victim_confidence=d.score * 0.8 if d.role == "victim" else 0.0,
-                report_obstacle=d.role == "obstacle",
+                report_obstacle=d.role == "obstacle", camera_label=True,
             ))
         return out
+
+    def person_detectability(self, clusters: Sequence[Cluster], shapes: Sequence[Shape], corners: np.ndarray,
+                             proj: assoc.Projection, calib: Calibration, t_cam: np.ndarray) -> np.ndarray:
+        """0..1 per cluster: how surely the detector would have boxed a person there, had the
+        cluster been one. The product of the share of its image box inside the image, the
+        share not hidden behind nearer clusters, a ramp on its size in pixels
+        (``detect_min_size``…``detect_full_size`` of the image's longer side) and, for a lying
+        shape, ``lying_detectability`` (COCO's person class is mostly upright people).
+        ``corners`` and ``proj`` are the clusters' box corners and their projection."""
+        p = self.params
+        w, h = calib.image_width, calib.image_height
+        # the same boxes on an image plane three times as large around this one: unclipped
+        shift = np.array([[1.0, 0.0, w], [0.0, 1.0, h], [0.0, 0.0, 1.0]])
+        wide = assoc.project_boxes(corners, shift @ calib.P, t_cam, 3 * w, 3 * h, p.min_depth).boxes
+        in_view = np.where(proj.visible, _area(proj.boxes) / np.maximum(_area(wide), 1e-9), 0.0)
+        side = np.maximum(proj.boxes[:, 2] - proj.boxes[:, 0], proj.boxes[:, 3] - proj.boxes[:, 1])
+        size = np.clip((side / max(w, h) - p.detect_min_size) / (p.detect_full_size - p.detect_min_size),
+                       0.0, 1.0)
+        pose = np.array([p.lying_detectability if s.label == "person_lying" else 1.0 for s in shapes],
+                        dtype=np.float64)
+        ranges = np.array([c.range for c in clusters], dtype=np.float64)
+        hidden = hidden_share(proj.boxes, proj.visible, ranges)
+        return np.clip(in_view, 0.0, 1.0) * (1.0 - hidden) * size * pose
 
     def floor_detections(self, stamp: float, calib: Calibration) -> list[tuple[Detection, np.ndarray]]:
         """Vision's floor obstacles (paper 000's floor pattern analysis) of the frame at
@@ -323,7 +367,7 @@ class Fusion:
         tracks = self.objects.update(site, stamp)
         objects, reports = [], []
         for o, t, ps in zip(obs, tracks, site, strict=True):
-            t.vote(o.role, o.confidence * (2.0 if "camera" in o.sources else 1.0))
+            t.vote(o.role, o.confidence * (2.0 if o.camera_label else 1.0))
             centre, size, yaw = o.box
             fo = FusedObject(
                 track_id=t.id, label=o.label, role=o.role, sources=o.sources,
@@ -445,3 +489,26 @@ class Fusion:
 
 def _box2d(box: np.ndarray | Sequence[float]) -> tuple[float, float, float, float]:
     return (float(box[0]), float(box[1]), float(box[2]), float(box[3]))
+
+
+def _area(boxes: np.ndarray) -> np.ndarray:
+    return np.clip(boxes[:, 2] - boxes[:, 0], 0.0, None) * np.clip(boxes[:, 3] - boxes[:, 1], 0.0, None)
+
+
+def hidden_share(boxes: np.ndarray, visible: np.ndarray, ranges: np.ndarray,
+                 grid: int = OCCLUSION_GRID) -> np.ndarray:
+    """Share of each visible image box covered by the boxes of clusters nearer to the camera
+    (sampled on a ``grid``×``grid`` lattice): a person behind a pile cannot be detected."""
+    out = np.zeros(len(boxes))
+    t = (np.arange(grid) + 0.5) / grid
+    for i in np.flatnonzero(visible):
+        front = visible & (ranges < ranges[i])
+        if not front.any():
+            continue
+        x1, y1, x2, y2 = boxes[i]
+        u, v = (a.ravel() for a in np.meshgrid(x1 + t * (x2 - x1), y1 + t * (y2 - y1)))
+        f = boxes[front]
+        covered = ((u[:, None] >= f[:, 0]) & (u[:, None] <= f[:, 2])
+                   & (v[:, None] >= f[:, 1]) & (v[:, None] <= f[:, 3])).any(axis=1)
+        out[i] = covered.mean()
+    return out

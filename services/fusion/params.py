@@ -72,7 +72,21 @@ class FusionParams(BaseModel):
     )
     unconfirmed_victim_factor: float = Field(
         default=0.6, ge=0, le=1,
-        description="person shapes the camera saw without a person box keep this share of confidence",
+        description="person shapes the camera saw whole, unoccluded, big enough and standing, without a "
+                    "person box, keep this share of confidence (less detectable ones keep more)",
+    )
+    detect_min_size: float = Field(
+        default=0.03, gt=0, le=1,
+        description="a person's image box smaller than this share of the image's longer side: "
+                    "the detector cannot find it, so its silence says nothing",
+    )
+    detect_full_size: float = Field(
+        default=0.1, gt=0, le=1,
+        description="a person's image box from this share of the image's longer side on: big enough to find",
+    )
+    lying_detectability: float = Field(
+        default=0.3, ge=0, le=1,
+        description="how often a COCO person detector finds a lying body it would find standing",
     )
     min_thickness: float = Field(
         default=0.08, ge=0, description="thinner clusters are surfaces (wall pieces, panels), m"
@@ -162,6 +176,8 @@ class FusionParams(BaseModel):
             raise ValueError("lying_min_length must be below lying_max_length")
         if self.gap_min_width >= self.gap_max_width:
             raise ValueError("gap_min_width must be below gap_max_width")
+        if self.detect_min_size >= self.detect_full_size:
+            raise ValueError("detect_min_size must be below detect_full_size")
         if self.recess_min >= self.recess_max:
             raise ValueError("recess_min must be below recess_max")
         return self

@@ -66,6 +66,8 @@ def for_annotation(ann: Any, field: FieldInfo | None = None) -> st.SearchStrateg
         return st.one_of(*[for_annotation(a, field) for a in args])
     if origin is Literal:
         return st.sampled_from(args)
+    if origin is tuple and len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]
+        return st.lists(for_annotation(args[0]), max_size=8).map(tuple)
     if origin is tuple:
         return st.tuples(*[for_annotation(a) for a in args])
     if origin is list:

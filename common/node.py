@@ -94,21 +94,31 @@ def open_session(settings: NodeSettings, stop: threading.Event | None = None,
 
 
 class Window:
-    """The last N durations (ms), for p50/p99 without unbounded memory."""
+    """The last ``size`` durations (ms) in a numpy ring, for p50/p99 without unbounded memory.
+
+    Quantiles are numpy's default (linear) percentiles, taken by a partial sort of a copy:
+    a stats reply asks for a dozen windows at once, and ``np.percentile`` on a list per
+    window made the center's ``stats`` cost 3.7 ms, ten times its store's part.
+    """
 
     def __init__(self, size: int = 1024) -> None:
-        self._values: deque[float] = deque(maxlen=size)
+        self._values = np.empty(size)
         self.count = 0
 
     def add(self, ms: float) -> None:
-        self._values.append(ms)
+        self._values[self.count % len(self._values)] = ms
         self.count += 1
 
     def quantiles(self) -> tuple[float, float]:
-        if not self._values:
+        values = self._values[:min(self.count, len(self._values))].copy()
+        n = len(values)
+        if n == 0:
             return 0.0, 0.0
-        p50, p99 = np.percentile(np.array(list(self._values), dtype=float), [50, 99])
-        return float(p50), float(p99)
+        spots = [(int(q * (n - 1)), q * (n - 1)) for q in (0.5, 0.99)]
+        values.partition(sorted({i for lo, _ in spots for i in (lo, min(lo + 1, n - 1))}))
+        p50, p99 = (float(values[lo] + (values[min(lo + 1, n - 1)] - values[lo]) * (pos - lo))
+                    for lo, pos in spots)
+        return p50, p99
 
 
 class Publisher(Generic[M]):

@@ -29,7 +29,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import msgpack
-import numpy as np
 import zenoh
 from pydantic import Field, field_validator
 
@@ -38,7 +37,7 @@ from common import log as logs
 from common.codec import DecodeError, decode, encode, encoding_of
 from common.config import NodeSettings
 from common.messages import REPORT_KINDS, Header, IngestAck, Report
-from common.node import Node
+from common.node import Node, Window
 from services.center.geo import GeoOrigin
 from services.center.params import ALL_PARAMS, Params, QueryError, moves_with_clock, parse_params
 from services.center.store import INCIDENT_KINDS, OBJECT_QUERIES, Ingested, Store, compact
@@ -108,39 +107,6 @@ class _Queue:
         return len(self._items)
 
 
-class _Durations:
-    """The last ``size`` values of a timing in a numpy ring, and how many were ever added."""
-
-    __slots__ = ("values", "seen")
-
-    def __init__(self, size: int) -> None:
-        self.values = np.empty(size)
-        self.seen = 0
-
-    def add(self, value: float) -> None:
-        self.values[self.seen % len(self.values)] = value
-        self.seen += 1
-
-    def recent(self) -> np.ndarray:
-        """A copy of the values kept (in no particular order)."""
-        return self.values[:min(self.seen, len(self.values))].copy()
-
-
-def _quantiles(values: np.ndarray, qs: tuple[float, ...]) -> list[float]:
-    """numpy's default (linear) percentiles, from a partial sort in place.
-
-    ``stats`` asks for a dozen windows at once; ``np.percentile`` on a list per window (as
-    ``common.node.Window`` does) made that reply cost 3.7 ms, ten times the store's part.
-    """
-    n = len(values)
-    if n == 0:
-        return [0.0 for _ in qs]
-    spots = [(int(q * (n - 1)), q * (n - 1)) for q in qs]
-    values.partition(sorted({i for lo, _ in spots for i in (lo, min(lo + 1, n - 1))}))
-    return [float(values[lo] + (values[min(lo + 1, n - 1)] - values[lo]) * (pos - lo))
-            for lo, pos in spots]
-
-
 class Metrics:
     """Counters and timing windows shared by the center's threads (each update is locked)."""
 
@@ -148,7 +114,7 @@ class Metrics:
         self._lock = threading.Lock()
         self._size = size
         self._counts: Counter[str] = Counter()
-        self._windows: dict[str, _Durations] = {}
+        self._windows: dict[str, Window] = {}
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -158,15 +124,14 @@ class Metrics:
         with self._lock:
             window = self._windows.get(name)
             if window is None:
-                window = self._windows[name] = _Durations(self._size)
+                window = self._windows[name] = Window(self._size)
             window.add(value)
 
     def snapshot(self) -> dict[str, Any]:
         with self._lock:
             out: dict[str, Any] = dict(self._counts)
-            windows = [(name, w.recent(), w.seen) for name, w in self._windows.items()]
-        for name, values, seen in windows:
-            p50, p99 = _quantiles(values, (0.5, 0.99))
+            windows = [(name, w.quantiles(), w.count) for name, w in self._windows.items()]
+        for name, (p50, p99), seen in windows:
             out[name] = {"p50": round(p50, 3), "p99": round(p99, 3), "n": seen}
         return out
 

@@ -7,7 +7,9 @@ warm-up. Baseline: scikit-learn ``DBSCAN(eps=0.8, min_samples=10)`` on each raw 
 axis-aligned box). Recall uses the ``sarbot eval lidar`` criteria on the same frames.
 Peak memory is traced (tracemalloc) over one scan, outside the timed runs. Prints one
 JSON object; times are wall-clock medians (and the CPU time of ours, which the shared
-2-core machine disturbs less).
+2-core machine disturbs less). The process is set up as the service sets itself up: one
+BLAS thread, and freed memory kept for the next scan (``common/allocator.py``;
+``page_faults_per_scan`` shows it, ``--default-allocator`` turns it off for comparison).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import sys
 import time
 import tracemalloc
@@ -26,6 +29,7 @@ from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from common.allocator import keep_freed_memory  # noqa: E402
 from common.data import data_root  # noqa: E402
 from common.datasets.kitti import KittiObjectFrame, iter_object_frames  # noqa: E402
 from services.lidar.evaluate import Report, score_frame  # noqa: E402
@@ -70,6 +74,7 @@ def run(root: Path, runs: int) -> dict[str, object]:
     wall: list[float] = []
     cpu: list[float] = []
     stages: dict[str, list[float]] = {}
+    faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     for _ in range(runs):
         for cloud in clouds:
             t0, c0 = time.perf_counter(), time.thread_time()
@@ -78,6 +83,7 @@ def run(root: Path, runs: int) -> dict[str, object]:
             cpu.append((time.thread_time() - c0) * 1e3)
             for k, v in result.stage_ms.items():
                 stages.setdefault(k, []).append(v)
+    faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / len(wall)
     ours = Report(radius=RADIUS)
     for frame, cloud in zip(frames, clouds, strict=True):
         centres = np.array([c.center[:2] for c in process(cloud, params).clusters]).reshape(-1, 2)
@@ -108,6 +114,7 @@ def run(root: Path, runs: int) -> dict[str, object]:
         "baseline_peak_mem_mb": round(
             _peak_mb(_baseline_centres, biggest[:, :3].astype(np.float64)), 1
         ),
+        "page_faults_per_scan": round(faults, 1),
         "stage_p50_ms": {k: round(float(np.median(v)), 2) for k, v in stages.items()},
         "points_per_scan": int(np.median([len(c) for c in clouds])),
         "frames": len(frames),
@@ -120,13 +127,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--root", type=Path, default=data_root() / "kitti" / "object")
     parser.add_argument("--runs", type=int, default=10, help="timed passes over the scans")
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave glibc's malloc thresholds as they are")
     args = parser.parse_args(argv)
     if not args.root.is_dir():
         print(json.dumps({"error": f"no KITTI object folder at {args.root} (set SARBOT_DATA)"}))
         return 2
-    # Tiny matrices everywhere: BLAS threads only spin (the service limits them the same way).
+    # Tiny matrices everywhere: BLAS threads only spin; and the scans' temporaries are kept
+    # mapped between scans. The service runs the same way.
+    allocator_tuned = not args.default_allocator and keep_freed_memory()
     with threadpool_limits(limits=1, user_api="blas"):
-        print(json.dumps(run(args.root, args.runs)))
+        print(json.dumps({**run(args.root, args.runs), "allocator_tuned": allocator_tuned}))
     return 0
 
 

@@ -13,6 +13,7 @@ from threadpoolctl import threadpool_limits
 
 from common import keys
 from common import log as logs
+from common.allocator import keep_freed_memory
 from common.config import NodeSettings
 from common.messages import Clusters, Header, PointCloud, TraversabilityGrid
 from common.node import Node
@@ -31,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     # The numeric work is many tiny matrices: BLAS threads only spin and steal the core
     # the rest of the robot needs (measured: 1.7× more CPU per scan with 2 threads).
     threadpool_limits(limits=1, user_api="blas")
+    # Each scan's temporaries would otherwise be faulted in afresh (common/allocator.py).
+    keep_freed_memory()
     with Node("lidar", settings) as node:
         robot = settings.robot_id
         clusters_pub = node.publisher(keys.clusters(robot), Clusters, qos="sensor")

@@ -39,9 +39,14 @@ class Groups:
     size: np.ndarray
 
     @classmethod
-    def of(cls, labels: np.ndarray) -> Groups:
+    def of(cls, labels: np.ndarray, *, stable: bool = False) -> Groups:
+        """``stable`` keeps each group's points in input order: a radix sort where the labels
+        fit 16 bits, a few times faster than the default sort."""
         keep = np.flatnonzero(labels >= 0)
-        order = keep[np.argsort(labels[keep])]
+        lab = labels[keep]
+        if stable and len(lab) and int(lab.max()) < 2**16:
+            lab = lab.astype(np.uint16)
+        order = keep[np.argsort(lab, kind="stable" if stable else None)]
         lab = labels[order]
         first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]]) if len(lab) else keep[:0]
         return cls(order, first, lab[first], np.diff(np.r_[first, len(lab)]))
@@ -50,14 +55,18 @@ class Groups:
         """Run index of each sorted point."""
         return np.repeat(np.arange(len(self.first)), self.size)
 
+    def sorted(self, values: np.ndarray) -> np.ndarray:
+        """``values`` in the groups' order (np.take: rows several times faster than [ ])."""
+        return np.take(values, self.order, axis=0)
+
     def sum(self, values: np.ndarray) -> np.ndarray:
-        return np.add.reduceat(values[self.order], self.first, axis=0)
+        return np.add.reduceat(self.sorted(values), self.first, axis=0)
 
     def max(self, values: np.ndarray) -> np.ndarray:
-        return np.maximum.reduceat(values[self.order], self.first, axis=0)
+        return np.maximum.reduceat(self.sorted(values), self.first, axis=0)
 
     def min(self, values: np.ndarray) -> np.ndarray:
-        return np.minimum.reduceat(values[self.order], self.first, axis=0)
+        return np.minimum.reduceat(self.sorted(values), self.first, axis=0)
 
 
 def _edge_distance(c: np.ndarray, first: np.ndarray, size: np.ndarray) -> np.ndarray:
@@ -94,7 +103,7 @@ def lshape_yaws(xy: np.ndarray, groups: Groups, step_deg: float) -> np.ndarray:
     rank = np.arange(len(groups.order)) - np.repeat(groups.first, groups.size)
     keep = rank % np.repeat(stride, groups.size) == 0
     run = groups.run()[keep]
-    pts = xy[groups.order[keep]]
+    pts = np.take(xy, np.compress(keep, groups.order), axis=0)
     first = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
     size = np.diff(np.r_[first, len(run)])
     coarse_step = max(_LSHAPE_COARSE_DEG, step_deg)
@@ -189,9 +198,9 @@ def describe_all(
     z_lo, z_hi = g.min(pts[:, 2]), g.max(pts[:, 2])
     # oriented box from the principal axes of the ground plan (2×2 covariance, closed form)
     run = g.run()
-    xy = pts[g.order, :2]
+    xy = g.sorted(pts[:, :2])
     mean = np.add.reduceat(xy, g.first, axis=0) / g.size[:, None]
-    d = xy - mean[run]
+    d = xy - np.take(mean, run, axis=0)
     sxx, syy, sxy = (np.add.reduceat(v, g.first)
                      for v in (d[:, 0] ** 2, d[:, 1] ** 2, d[:, 0] * d[:, 1]))
     yaw = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
@@ -199,19 +208,19 @@ def describe_all(
     a_lo, a_hi = np.minimum.reduceat(along, g.first), np.maximum.reduceat(along, g.first)
     c_lo, c_hi = np.minimum.reduceat(across, g.first), np.maximum.reduceat(across, g.first)
     obb_mid_a, obb_mid_c = (a_lo + a_hi) / 2, (c_lo + c_hi) / 2
-    profile = height_profiles(along, a_lo, a_hi, heights[g.order], run)
+    profile = height_profiles(along, a_lo, a_hi, g.sorted(heights), run)
     obb_xy = mean + np.stack([obb_mid_a * np.cos(yaw) - obb_mid_c * np.sin(yaw),
                               obb_mid_a * np.sin(yaw) + obb_mid_c * np.cos(yaw)], axis=1)
     # raw returns: exact axis-aligned box and the return closest to the centroid
-    rg = Groups.of(raw_labels)
+    rg = Groups.of(raw_labels, stable=True)  # only extremes are taken: any order will do
     rslot = np.searchsorted(rg.label, g.label)
-    raw_sorted = raw[rg.order]
+    raw_sorted = rg.sorted(raw)
     r_lo = np.minimum.reduceat(raw_sorted, rg.first, axis=0)[rslot]
     r_hi = np.maximum.reduceat(raw_sorted, rg.first, axis=0)[rslot]
     rrun = rg.run()
     centre_of_run = np.zeros((len(rg.first), 3))
     centre_of_run[rslot] = centroid
-    offset = raw_sorted - centre_of_run[rrun]
+    offset = raw_sorted - np.take(centre_of_run, rrun, axis=0)
     dist2 = np.einsum("ij,ij->i", offset, offset)
     # the first point of each run at its run's smallest distance
     nearest = np.flatnonzero(dist2 == np.minimum.reduceat(dist2, rg.first)[rrun])
@@ -229,28 +238,18 @@ def describe_all(
                           m1 * np.sin(lyaw) + m2 * np.cos(lyaw)], axis=1)
     passed = (a_hi - a_lo <= p.cluster_max_length) & (height <= p.cluster_max_height)
     passed &= rng <= p.cluster_max_range
-    out: list[Cluster] = []
-    rows = profile.tolist()
-    for k in np.flatnonzero(passed).tolist():
-        out.append(Cluster(
-            id=len(out),
-            n_points=int(round(float(count[k]))),
-            centroid=_vec3(centroid[k]),
-            center=(float(centre_xy[k, 0]), float(centre_xy[k, 1]),
-                    float(r_lo[k, 2] + r_hi[k, 2]) / 2.0),
-            aabb_min=_vec3(r_lo[k]),
-            aabb_max=_vec3(r_hi[k]),
-            obb_center=(float(obb_xy[k, 0]), float(obb_xy[k, 1]), float(z_lo[k] + z_hi[k]) / 2.0),
-            obb_size=(float(a_hi[k] - a_lo[k]), float(c_hi[k] - c_lo[k]),
-                      float(z_hi[k] - z_lo[k])),
-            obb_yaw=float(yaw[k]),
-            height=max(float(height[k]), 0.0),
-            closest_point=_vec3(closest[k]),
-            range=float(rng[k]),
-            height_profile=tuple(rows[k]),
-        ))
-    return out
-
-
-def _vec3(v: np.ndarray) -> tuple[float, float, float]:
-    return (float(v[0]), float(v[1]), float(v[2]))
+    k = np.flatnonzero(passed)
+    # every field as one row of floats per cluster: one tolist() instead of a float() each
+    rows = np.column_stack([
+        np.round(count[k]), centroid[k], centre_xy[k], (r_lo[k, 2] + r_hi[k, 2]) / 2.0,
+        r_lo[k], r_hi[k], obb_xy[k], (z_lo[k] + z_hi[k]) / 2.0, a_hi[k] - a_lo[k],
+        c_hi[k] - c_lo[k], z_hi[k] - z_lo[k], yaw[k], np.maximum(height[k], 0.0), closest[k],
+        rng[k], profile[k],
+    ]).tolist()
+    return [
+        Cluster(id=n, n_points=int(r[0]), centroid=tuple(r[1:4]), center=tuple(r[4:7]),
+                aabb_min=tuple(r[7:10]), aabb_max=tuple(r[10:13]), obb_center=tuple(r[13:16]),
+                obb_size=tuple(r[16:19]), obb_yaw=r[19], height=r[20],
+                closest_point=tuple(r[21:24]), range=r[24], height_profile=tuple(r[25:]))
+        for n, r in enumerate(rows)
+    ]

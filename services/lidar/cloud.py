@@ -144,7 +144,7 @@ def airborne_returns(
     near = np.flatnonzero(r <= max_range)
     if len(near) < 3 or not (intensity[near] <= max_intensity).any():
         return out
-    x, y, z = xyz[near, 0], xyz[near, 1], xyz[near, 2]
+    x, y, z = xyz[:, 0][near], xyz[:, 1][near], xyz[:, 2][near]
     rng = np.sqrt(r[near] ** 2 + z**2)
     ring = _rings(np.degrees(np.arctan2(z, r[near])), ring_spacing_deg / 4.0)
     order = np.argsort(ring * 8.0 + np.arctan2(y, x))  # by ring, then azimuth (span 2π < 8)

@@ -32,7 +32,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
@@ -60,11 +60,25 @@ def _nearest(point: np.ndarray, dist: np.ndarray, n: int) -> np.ndarray:
     return np.flatnonzero(dist == best[point])
 
 
+def _components(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
+    """Connected-component label of each of ``n`` nodes joined by the edges (i, j), i sorted.
+
+    Handed to scipy as the CSR matrix it would otherwise build: with the rows already in
+    order that is a bincount, and float64 data is the type it would convert to (a COO
+    matrix costs a sort, a duplicate check and a copy per call, twice the search itself).
+    """
+    indptr = np.zeros(n + 1, dtype=np.intp)
+    np.cumsum(np.bincount(i, minlength=n), out=indptr[1:])
+    graph = csr_matrix((np.ones(len(j)), j, indptr), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
 @dataclass(frozen=True)
 class RadiusGraph:
-    """Every pair of points within ``radius``, with 3D and bird's-eye distances."""
+    """Every pair of points within ``radius``, with 3D and bird's-eye distances, in row order."""
 
     n: int
+    radius: float
     i: np.ndarray
     j: np.ndarray
     dist: np.ndarray
@@ -72,29 +86,46 @@ class RadiusGraph:
 
     @classmethod
     def build(cls, xyz: np.ndarray, radius: float) -> RadiusGraph:
-        pairs = cKDTree(xyz).query_pairs(radius, output_type="ndarray")
-        # in row order: every later connected-components call converts a subset of these
-        # pairs to a sparse matrix, which costs ~40 % less when they are already sorted
-        pairs = pairs[np.argsort(pairs[:, 0] * len(xyz) + pairs[:, 1])]
-        i, j = pairs[:, 0], pairs[:, 1]
-        delta = xyz[i] - xyz[j]
-        bev2 = delta[:, 0] ** 2 + delta[:, 1] ** 2
-        return cls(len(xyz), i, j, np.sqrt(bev2 + delta[:, 2] ** 2), np.sqrt(bev2))
+        # a median split on the widest side instead of the balanced tree: the same pairs,
+        # 10 % sooner on these clouds
+        pairs = cKDTree(xyz, balanced_tree=False).query_pairs(radius, output_type="ndarray")
+        # in row order, which every connected-components call relies on (``_components``);
+        # a stable sort of 16-bit row numbers is a radix sort, a few times faster
+        rows = pairs[:, 0].astype(np.uint16) if len(xyz) <= 2**16 else pairs[:, 0]
+        pairs = pairs[np.argsort(rows, kind="stable")]
+        i, j = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+        x, y, z = (np.ascontiguousarray(xyz[:, k]) for k in range(3))
+        bev2 = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2
+        return cls(len(xyz), radius, i, j, np.sqrt(bev2 + (z[i] - z[j]) ** 2), np.sqrt(bev2))
 
-    def dbscan(self, edges: np.ndarray, weights: np.ndarray, min_samples: float,
-               members: np.ndarray | None = None) -> np.ndarray:
-        """DBSCAN labels over the pairs selected by ``edges`` (a mask over the pairs).
+    def within(self, radius: float, *, bev: bool = False) -> RadiusGraph:
+        """The pairs within a smaller ``radius`` (bird's-eye distance with ``bev``): the
+        finer levels of the hierarchy search no tree, and each works on its own pairs only."""
+        keep = np.flatnonzero((self.dist_bev if bev else self.dist) <= radius)
+        return RadiusGraph(self.n, self.radius if bev else radius, self.i[keep], self.j[keep],
+                           self.dist[keep], self.dist_bev[keep])
 
-        Points outside ``members`` (a mask over the points) are left out: label -1.
+    def dbscan(self, weights: np.ndarray, min_samples: float, members: np.ndarray | None = None,
+               labels: np.ndarray | None = None) -> np.ndarray:
+        """DBSCAN labels over the pairs.
+
+        Points outside ``members`` (a mask over the points) are left out: label -1. With
+        ``labels``, only pairs inside one labelled cluster count: each new cluster lies
+        within one old one.
         """
-        n, i, j, dist = self.n, self.i[edges], self.j[edges], self.dist[edges]
+        n, i, j, dist = self.n, self.i, self.j, self.dist
+        if labels is not None:
+            same = labels[i] == labels[j]
+            if members is not None:
+                same &= members[i]  # then also j: both lie in one cluster
+            keep = np.flatnonzero(same)
+            i, j, dist = i[keep], j[keep], dist[keep]
         w = weights if members is None else np.where(members, weights, 0.0)
         core = w + np.bincount(i, w[j], n) + np.bincount(j, w[i], n) >= min_samples
         if members is not None:
             core &= members
-        both = core[i] & core[j]
-        graph = coo_matrix((np.ones(int(both.sum()), dtype=np.int8), (i[both], j[both])), (n, n))
-        comp = connected_components(graph, directed=False)[1]
+        both = np.flatnonzero(core[i] & core[j])
+        comp = _components(i[both], j[both], n)
         labels = np.where(core, comp, -1)
         # a border point (not core, a core neighbour) takes its nearest core neighbour's label
         to_core = core[j] & ~core[i]
@@ -102,19 +133,20 @@ class RadiusGraph:
         if members is not None:
             to_core &= members[i]
             from_core &= members[j]
+        to_core, from_core = np.flatnonzero(to_core), np.flatnonzero(from_core)
         border = np.concatenate([i[to_core], j[from_core]])
         anchor = np.concatenate([j[to_core], i[from_core]])
         pick = _nearest(border, np.concatenate([dist[to_core], dist[from_core]]), n)
         labels[border[pick]] = comp[anchor[pick]]
         return compact(labels)
 
-    def attach(self, labels: np.ndarray, members: np.ndarray, radius: float) -> np.ndarray:
+    def attach(self, labels: np.ndarray, members: np.ndarray) -> np.ndarray:
         """Give noise points in ``members`` the label of their nearest labelled member."""
         noise = members & (labels < 0)
-        ok = (self.dist <= radius) & members[self.i] & members[self.j]
-        i, j, dist = self.i[ok], self.j[ok], self.dist[ok]
-        fwd = noise[i] & (labels[j] >= 0)
-        back = noise[j] & (labels[i] >= 0)
+        i, j, dist = self.i, self.j, self.dist
+        ok = members[i] & members[j]
+        fwd = np.flatnonzero(ok & noise[i] & (labels[j] >= 0))
+        back = np.flatnonzero(ok & noise[j] & (labels[i] >= 0))
         pts = np.concatenate([i[fwd], j[back]])
         src = np.concatenate([j[fwd], i[back]])
         pick = _nearest(pts, np.concatenate([dist[fwd], dist[back]]), self.n)
@@ -130,8 +162,7 @@ def dbscan(
     if len(xyz) == 0:
         return np.zeros(0, dtype=np.intp)
     w = np.ones(len(xyz)) if weights is None else np.asarray(weights, dtype=np.float64)
-    graph = RadiusGraph.build(xyz, eps)
-    return graph.dbscan(np.ones(len(graph.i), dtype=bool), w, min_samples)
+    return RadiusGraph.build(xyz, eps).dbscan(w, min_samples)
 
 
 _FOOTPRINT_ANGLES = np.radians(np.arange(0.0, 90.0, 5.0))
@@ -152,7 +183,7 @@ def footprints(xy: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     lab = labels[order]
     first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
     c, s = np.cos(_FOOTPRINT_ANGLES), np.sin(_FOOTPRINT_ANGLES)
-    pts = xy[order]
+    pts = np.take(xy, order, axis=0)
     a = pts @ np.stack([c, s])  # N × angles
     b = pts @ np.stack([-s, c])
     ext_a = np.maximum.reduceat(a, first, axis=0) - np.minimum.reduceat(a, first, axis=0)
@@ -164,22 +195,44 @@ def footprints(xy: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-def _split(
-    graph: RadiusGraph, labels: np.ndarray, candidates: np.ndarray, edges: np.ndarray,
-    weights: np.ndarray, min_samples: float, min_share: float, attach_radius: float,
-) -> np.ndarray:
-    """Re-cluster the candidate clusters within themselves; keep splits into ≥ 2 pieces.
+def _too_big(xy: np.ndarray, labels: np.ndarray, n: int, max_length: float,
+             max_width: float) -> np.ndarray:
+    """Which clusters' ``footprints`` are longer than ``max_length`` or wider than
+    ``max_width``. Only where the axis-aligned box allows it is the rectangle searched: no
+    rectangle is longer than that box's diagonal, and the smallest one, no larger than the
+    box, is at most the square root of its area wide."""
+    keep = labels >= 0
+    lab, pts = np.compress(keep, labels), np.compress(keep, xy, axis=0)
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    for k in range(2):
+        np.minimum.at(lo[:, k], lab, pts[:, k])
+        np.maximum.at(hi[:, k], lab, pts[:, k])
+    dx, dy = (hi - lo).T
+    maybe = (np.hypot(dx, dy) > max_length) | (np.sqrt(dx * dy) > max_width)
+    big = np.zeros(n, dtype=bool)
+    if maybe.any():
+        size = footprints(xy, np.where(keep & maybe[np.maximum(labels, 0)], labels, -1), n)
+        big = (size[:, 0] > max_length) | (size[:, 1] > max_width)
+    return big
 
-    ``edges`` are the pairs the finer clustering may use; pairs across two clusters never
-    count, so each piece lies in one parent. A piece must hold ``min_share`` of its
-    parent's weight to count as one.
+
+def _split(
+    fine: RadiusGraph, coarse: RadiusGraph, labels: np.ndarray, candidates: np.ndarray,
+    weights: np.ndarray, min_samples: float, min_share: float,
+) -> np.ndarray:
+    """Re-cluster the candidate clusters within themselves on the ``fine`` pairs; keep
+    splits into ≥ 2 pieces.
+
+    Pairs across two clusters never count, so each piece lies in one parent. A piece must
+    hold ``min_share`` of its parent's weight to count as one; what a split leaves as
+    noise rejoins the nearest piece over the ``coarse`` pairs (the parent's radius).
     """
     n = int(labels.max()) + 1
     members = (labels >= 0) & candidates[np.maximum(labels, 0)]
     if not members.any():
         return labels
-    sub = graph.dbscan(edges & (labels[graph.i] == labels[graph.j]), weights, min_samples,
-                       members)
+    sub = fine.dbscan(weights, min_samples, members, labels)
     n_sub = int(sub.max()) + 1
     if n_sub < 2:
         return labels
@@ -193,7 +246,7 @@ def _split(
     if not split.any():
         return labels
     kept = np.where(split & ok & big[np.maximum(sub, 0)], sub, -1)
-    kept = graph.attach(kept, split, attach_radius)
+    kept = coarse.attach(kept, split)
     out = labels.copy()
     out[split] = np.where(kept[split] >= 0, n + kept[split], -1)
     return compact(out)
@@ -223,19 +276,20 @@ def cluster_points(
     vox = voxel_downsample(xyz, min(voxel, eps / 2))
     w = np.bincount(vox.inverse, weights=weights, minlength=len(vox.points))
     graph = RadiusGraph.build(vox.points, eps)
-    labels = graph.dbscan(np.ones(len(graph.i), dtype=bool), w, min_samples)
-    parent_eps = eps
+    labels = graph.dbscan(w, min_samples)
+    parent = graph
     for fine_eps in recluster_eps:
         n = int(labels.max()) + 1
         if n == 0:
             break
-        size = footprints(vox.points[:, :2], labels, n)
-        big = (size[:, 0] > max_length) | (size[:, 1] > max_width)
-        labels = _split(graph, labels, big, graph.dist <= fine_eps, w, min_samples, 0.0,
-                        parent_eps)
-        parent_eps = fine_eps
+        big = _too_big(vox.points[:, :2], labels, n, max_length, max_width)
+        if not big.any():
+            continue
+        fine = (parent if fine_eps <= parent.radius else graph).within(fine_eps)
+        labels = _split(fine, parent, labels, big, w, min_samples, 0.0)
+        parent = fine
     n = int(labels.max()) + 1
     if group_gap > 0 and n > 0:
-        labels = _split(graph, labels, np.ones(n, dtype=bool), graph.dist_bev <= group_gap, w,
-                        min_samples, group_min_share, eps)
+        labels = _split(graph.within(group_gap, bev=True), graph, labels, np.ones(n, dtype=bool),
+                        w, min_samples, group_min_share)
     return labels[vox.inverse]

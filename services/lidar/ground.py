@@ -50,7 +50,7 @@ def envelope(xyz: np.ndarray, cell: float, lowest: bool) -> np.ndarray:
     order = np.argsort(key)
     k = key[order]
     first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
-    z = xyz[order, 2] if lowest else -xyz[order, 2]
+    z = xyz[:, 2][order] if lowest else -xyz[:, 2][order]
     best = np.repeat(np.minimum.reduceat(z, first), np.diff(np.r_[first, len(k)]))
     is_best = np.flatnonzero(z == best)
     run = np.searchsorted(first, is_best, side="right") - 1
@@ -110,7 +110,7 @@ def fit_plane(
     for _ in range(3):
         if inliers.sum() < 3:
             return None
-        n, d = _lstsq_plane(xyz[inliers])
+        n, d = _lstsq_plane(np.compress(inliers, xyz, axis=0))
         inliers = np.abs(xyz @ n + d) < threshold
     count = int(inliers.sum())
     if count < min_inliers or n[2] < cos_tilt or (d > 0) != below or abs(d) > max_offset:
@@ -135,10 +135,10 @@ def find_ground(
     It must lie below the sensor (at most ``max_depth``) and hold ``min_fraction`` of the
     occupied cells, so a scene without a floor yields None rather than a stray plane.
     """
-    low = xyz[envelope(xyz, cell, lowest=True)]
+    low = np.take(xyz, envelope(xyz, cell, lowest=True), axis=0)
     need = max(min_inliers, int(math.ceil(min_fraction * len(low))))
     fit = fit_plane(
-        low[low[:, 2] < 0], below=True, threshold=threshold, iterations=iterations,
+        np.compress(low[:, 2] < 0, low, axis=0), below=True, threshold=threshold, iterations=iterations,
         max_tilt_deg=max_tilt_deg, min_inliers=need, max_offset=max_depth, seed=seed,
     )
     return None if fit is None else _refine(xyz, fit, threshold, iterations, max_tilt_deg, seed)
@@ -156,9 +156,10 @@ def _refine(xyz: np.ndarray, fit: PlaneFit, threshold: float, iterations: int,
     every point lets the densely seen floor outvote them. Kept only when it still meets the
     tilt constraint and stays within the threshold of the envelope's plane at the sensor.
     """
-    near = xyz[np.abs(fit.height(xyz)) < threshold]
+    near = np.compress(np.abs(fit.height(xyz)) < threshold, xyz, axis=0)
     if len(near) > REFINE_SAMPLE:  # a random sample fits a plane as well, at a fixed cost
-        near = near[np.random.default_rng(seed).choice(len(near), REFINE_SAMPLE, replace=False)]
+        near = np.take(near, np.random.default_rng(seed).choice(len(near), REFINE_SAMPLE,
+                                                                 replace=False), axis=0)
     again = fit_plane(near, below=True, threshold=threshold / 2, iterations=max(1, iterations // 3),
                       max_tilt_deg=max_tilt_deg, min_inliers=min(fit.inliers, len(near)),
                       seed=seed + 2)
@@ -200,16 +201,16 @@ def find_ceiling(
     roofs do not join up, a ceiling does); the plane is refit to that patch alone. Where a
     ground is known the ceiling must also be nearly parallel to it.
     """
-    up = xyz[level & (xyz[:, 2] > 0)]
-    high = up[envelope(up, cell, lowest=False)]
+    up = np.compress(level & (xyz[:, 2] > 0), xyz, axis=0)
+    high = np.take(up, envelope(up, cell, lowest=False), axis=0)
     fit = fit_plane(
         high, below=False, threshold=threshold, iterations=iterations,
         max_tilt_deg=max_tilt_deg, min_inliers=min_inliers, seed=seed + 1,
     )
     if fit is None:
         return None
-    on = high[np.abs(fit.height(high)) < threshold]
-    patch = on[_largest_patch(on[:, :2], cell)]
+    on = np.compress(np.abs(fit.height(high)) < threshold, high, axis=0)
+    patch = np.compress(_largest_patch(on[:, :2], cell), on, axis=0)
     if len(patch) < min_inliers or (np.ptp(patch[:, :2], axis=0) < min_extent).any():
         return None
     n, d = _lstsq_plane(patch)

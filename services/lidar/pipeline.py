@@ -94,8 +94,9 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         picked = subsample(len(keep), p.max_points, p.seed)
         if picked is not None:
             keep = keep[picked]
-        raw = xyz[keep].astype(np.float64)
-        raw = raw[~_airborne(raw, np.asarray(points), keep, p)]
+        # np.take and np.compress: several times faster than fancy and mask indexing of rows
+        raw = np.take(xyz, keep, axis=0).astype(np.float64)
+        raw = np.compress(~_airborne(raw, np.asarray(points), keep, p), raw, axis=0)
         vox = voxel_downsample(raw, p.voxel_size)
     if len(raw) < 3:
         return _empty(spec, n_input, n_roi, len(raw), "fewer than 3 finite points in the region",
@@ -159,7 +160,7 @@ def _airborne(raw: np.ndarray, points: np.ndarray, keep: np.ndarray, p: LidarPar
     (``cloud.airborne_returns``); none without an intensity column or with ``dust_filter`` off."""
     if not p.dust_filter or points.shape[1] < 4 or len(keep) == 0:
         return np.zeros(len(keep), dtype=bool)
-    return airborne_returns(raw, np.nan_to_num(points[keep, 3].astype(np.float64), nan=1.0),
+    return airborne_returns(raw, np.nan_to_num(points[:, 3][keep].astype(np.float64), nan=1.0),
                             max_range=p.dust_max_range, max_intensity=p.dust_max_intensity,
                             ring_spacing_deg=p.vertical_resolution_deg,
                             range_jump=p.dust_range_jump)

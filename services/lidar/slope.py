@@ -58,7 +58,7 @@ def _cell_normals(xyz: np.ndarray, cell: float) -> np.ndarray:
     """Normal of the plane fit to each point's ``cell`` voxel; NaN where undefined."""
     vox = voxel_downsample(xyz, cell)
     n_cells = len(vox.points)
-    centred = xyz - vox.points[vox.inverse]
+    centred = xyz - np.take(vox.points, vox.inverse, axis=0)
     cov = np.empty((n_cells, 3, 3))
     for a in range(3):
         for b in range(a, 3):
@@ -69,7 +69,7 @@ def _cell_normals(xyz: np.ndarray, cell: float) -> np.ndarray:
     normal *= np.where(normal[:, 2] < 0, -1.0, 1.0)[:, None]
     ok = (vox.counts >= _MIN_CELL_POINTS) & (vals[:, 1] > _MIN_PLANARITY * vals[:, 2])
     normal[~ok] = np.nan
-    return normal[vox.inverse]
+    return np.take(normal, vox.inverse, axis=0)
 
 
 def point_normals(xyz: np.ndarray, cell: float) -> np.ndarray:
@@ -87,7 +87,7 @@ def point_normals(xyz: np.ndarray, cell: float) -> np.ndarray:
     normals[:] = _cell_normals(xyz, cell)
     missing = np.flatnonzero(np.isnan(normals[:, 0]) & (xyz[:, 2] > 0))
     if len(missing):
-        normals[missing] = _cell_normals(xyz[missing], 3.0 * cell)
+        normals[missing] = _cell_normals(np.take(xyz, missing, axis=0), 3.0 * cell)
     return normals
 
 

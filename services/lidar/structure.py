@@ -78,7 +78,7 @@ def _fov(polar: Polar, resolution: float) -> tuple[float | None, float, float]:
     sector = np.floor(np.degrees(polar.azimuth) / AZIMUTH_SECTOR_DEG)
     sector = (sector - sector.min()).astype(np.int64)
     any_return = np.bincount(sector) > 0
-    top_return = np.bincount(sector[elev >= top - band], minlength=len(any_return)) > 0
+    top_return = np.bincount(np.compress(elev >= top - band, sector), minlength=len(any_return)) > 0
     covered = top_return.sum() / max(1, any_return.sum())
     return (top if covered >= TOP_COVERAGE else None), bottom, band
 
@@ -123,7 +123,7 @@ def tall_points(xyz: np.ndarray, heights: np.ndarray, candidates: np.ndarray, so
         return out
     polar = Polar.of(xyz)
     top, bottom, band = _fov(polar, resolution_deg)
-    p = xyz[idx]
+    p = np.take(xyz, idx, axis=0)
     r, elev = polar.r[idx], polar.elevation[idx]
     reach = heights[idx] >= high
     if top is not None:
@@ -133,7 +133,7 @@ def tall_points(xyz: np.ndarray, heights: np.ndarray, candidates: np.ndarray, so
     inv = voxel_downsample(p[:, :2], cell).inverse
     n = int(inv.max()) + 1
     z_top = np.full(n, -np.inf)
-    np.maximum.at(z_top, inv[reach], p[reach, 2])
+    np.maximum.at(z_top, np.compress(reach, inv), np.compress(reach, p[:, 2]))
     z_low = np.full(n, np.inf)
     np.minimum.at(z_low, inv, p[:, 2])
     r_cell = np.zeros(n)
@@ -181,7 +181,7 @@ def fit_walls(xy: np.ndarray, *, band: float, min_length: float, max_gap: float,
         left = np.flatnonzero(pool)
         if len(left) < min_points or len(walls) >= max_walls:
             break
-        pts = xy[left]
+        pts = np.take(xy, left, axis=0)
         pairs = rng.integers(0, len(pts), size=(iterations, 2))
         d = pts[pairs[:, 1]] - pts[pairs[:, 0]]
         length = np.hypot(d[:, 0], d[:, 1])
@@ -241,7 +241,7 @@ def hanging_points(heights: np.ndarray, xy: np.ndarray, labels: np.ndarray, *, m
     idx = np.flatnonzero(ok & (top[np.maximum(labels, 0)] >= min_height))
     if len(idx) == 0:
         return out
-    keys = cell_keys(xy[idx], cell)
+    keys = cell_keys(np.take(xy, idx, axis=0), cell)
     col = labels[idx].astype(np.int64) * (int(keys.max()) + 1) + keys
     order = np.lexsort((heights[idx], col))
     h, c = heights[idx][order], col[order]

@@ -114,6 +114,7 @@ class RadiusGraph:
         within one old one.
         """
         n, i, j, dist = self.n, self.i, self.j, self.dist
+        of_members = labels is not None and members is not None  # then so is every pair
         if labels is not None:
             same = labels[i] == labels[j]
             if members is not None:
@@ -124,29 +125,31 @@ class RadiusGraph:
         core = w + np.bincount(i, w[j], n) + np.bincount(j, w[i], n) >= min_samples
         if members is not None:
             core &= members
-        both = np.flatnonzero(core[i] & core[j])
+        ci, cj = core[i], core[j]
+        both = np.flatnonzero(ci & cj)
         comp = _components(i[both], j[both], n)
-        labels = np.where(core, comp, -1)
+        out = np.where(core, comp, -1)
         # a border point (not core, a core neighbour) takes its nearest core neighbour's label
-        to_core = core[j] & ~core[i]
-        from_core = core[i] & ~core[j]
-        if members is not None:
+        to_core = cj & ~ci
+        from_core = ci & ~cj
+        if members is not None and not of_members:
             to_core &= members[i]
             from_core &= members[j]
         to_core, from_core = np.flatnonzero(to_core), np.flatnonzero(from_core)
         border = np.concatenate([i[to_core], j[from_core]])
         anchor = np.concatenate([j[to_core], i[from_core]])
         pick = _nearest(border, np.concatenate([dist[to_core], dist[from_core]]), n)
-        labels[border[pick]] = comp[anchor[pick]]
-        return compact(labels)
+        out[border[pick]] = comp[anchor[pick]]
+        return compact(out)
 
     def attach(self, labels: np.ndarray, members: np.ndarray) -> np.ndarray:
-        """Give noise points in ``members`` the label of their nearest labelled member."""
+        """Give noise points in ``members`` the label of their nearest labelled point; every
+        labelled point must lie in ``members``."""
         noise = members & (labels < 0)
+        labelled = labels >= 0
         i, j, dist = self.i, self.j, self.dist
-        ok = members[i] & members[j]
-        fwd = np.flatnonzero(ok & noise[i] & (labels[j] >= 0))
-        back = np.flatnonzero(ok & noise[j] & (labels[i] >= 0))
+        fwd = np.flatnonzero(noise[i] & labelled[j])
+        back = np.flatnonzero(noise[j] & labelled[i])
         pts = np.concatenate([i[fwd], j[back]])
         src = np.concatenate([j[fwd], i[back]])
         pick = _nearest(pts, np.concatenate([dist[fwd], dist[back]]), self.n)

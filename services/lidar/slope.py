@@ -22,6 +22,14 @@ _MIN_CELL_POINTS = 4
 _MIN_PLANARITY = 0.05  # middle/largest eigenvalue: below this the points form a line
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a × b of n × 3 arrays: np.cross's arithmetic without its generic set-up,
+    which costs more than the products on a few thousand rows."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
 def _smallest_eigen(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eigenvalues (ascending, n × 3) and the least eigenvector (n × 3) of symmetric 3×3s.
 
@@ -43,8 +51,8 @@ def _smallest_eigen(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     small = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
     vals = np.stack([small, 3.0 * q - big - small, big], axis=1)
     rows = cov - small[:, None, None] * np.eye(3)
-    cands = np.stack([np.cross(rows[:, 0], rows[:, 1]), np.cross(rows[:, 0], rows[:, 2]),
-                      np.cross(rows[:, 1], rows[:, 2])], axis=1)
+    cands = np.stack([_cross(rows[:, 0], rows[:, 1]), _cross(rows[:, 0], rows[:, 2]),
+                      _cross(rows[:, 1], rows[:, 2])], axis=1)
     norms = np.linalg.norm(cands, axis=2)
     best = np.argmax(norms, axis=1)
     idx = np.arange(len(cov))

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.messages import Cluster
+from services.lidar.cloud import run_starts
 from services.lidar.params import LidarParams
 
 _LSHAPE_MAX_POINTS = 150  # points per cluster the orientation search scores
@@ -48,8 +49,8 @@ class Groups:
             lab = lab.astype(np.uint16)
         order = keep[np.argsort(lab, kind="stable" if stable else None)]
         lab = labels[order]
-        first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]]) if len(lab) else keep[:0]
-        return cls(order, first, lab[first], np.diff(np.r_[first, len(lab)]))
+        first = run_starts(lab)
+        return cls(order, first, lab[first], np.diff(first, append=len(lab)))
 
     def run(self) -> np.ndarray:
         """Run index of each sorted point."""
@@ -69,11 +70,16 @@ class Groups:
         return np.minimum.reduceat(self.sorted(values), self.first, axis=0)
 
 
-def _edge_distance(c: np.ndarray, first: np.ndarray, size: np.ndarray) -> np.ndarray:
-    """Distance of each coordinate to the nearer end of its run's extent (per angle)."""
-    hi = np.repeat(np.maximum.reduceat(c, first), size, axis=0)
-    lo = np.repeat(np.minimum.reduceat(c, first), size, axis=0)
-    return np.minimum(hi - c, c - lo)
+def _edge_distance(c: np.ndarray, first: np.ndarray, run: np.ndarray) -> np.ndarray:
+    """Distance of each coordinate to the nearer end of its run's extent (per angle).
+
+    The extents are spread back to the points with np.take by run index: np.repeat of
+    whole rows is ~6× slower here."""
+    hi = np.take(np.maximum.reduceat(c, first), run, axis=0)
+    lo = np.take(np.minimum.reduceat(c, first), run, axis=0)
+    hi -= c
+    np.subtract(c, lo, out=lo)
+    return np.minimum(hi, lo, out=hi)
 
 
 def _closeness(u: np.ndarray, v: np.ndarray, delta: np.ndarray, first: np.ndarray,
@@ -88,8 +94,9 @@ def _closeness(u: np.ndarray, v: np.ndarray, delta: np.ndarray, first: np.ndarra
     """
     cos, sin = np.cos(delta).astype(np.float32), np.sin(delta).astype(np.float32)
     uf, vf = u.astype(np.float32)[:, None], v.astype(np.float32)[:, None]
-    d = np.minimum(_edge_distance(uf * cos + vf * sin, first, size),
-                   _edge_distance(vf * cos - uf * sin, first, size))
+    run = np.repeat(np.arange(len(first)), size)
+    d = np.minimum(_edge_distance(uf * cos + vf * sin, first, run),
+                   _edge_distance(vf * cos - uf * sin, first, run))
     return np.add.reduceat(1.0 / np.maximum(d, np.float32(_CLOSENESS_FLOOR)), first)
 
 
@@ -104,8 +111,8 @@ def lshape_yaws(xy: np.ndarray, groups: Groups, step_deg: float) -> np.ndarray:
     keep = rank % np.repeat(stride, groups.size) == 0
     run = groups.run()[keep]
     pts = np.take(xy, np.compress(keep, groups.order), axis=0)
-    first = np.flatnonzero(np.r_[True, run[1:] != run[:-1]])
-    size = np.diff(np.r_[first, len(run)])
+    first = run_starts(run)
+    size = np.diff(first, append=len(run))
     coarse_step = max(_LSHAPE_COARSE_DEG, step_deg)
     coarse = np.radians(np.arange(0.0, 90.0, coarse_step))
     best = coarse[np.argmax(_closeness(pts[:, 0], pts[:, 1], coarse, first, size), axis=1)]
@@ -224,7 +231,7 @@ def describe_all(
     dist2 = np.einsum("ij,ij->i", offset, offset)
     # the first point of each run at its run's smallest distance
     nearest = np.flatnonzero(dist2 == np.minimum.reduceat(dist2, rg.first)[rrun])
-    firsts = nearest[np.r_[True, rrun[nearest][1:] != rrun[nearest][:-1]]]
+    firsts = nearest[run_starts(rrun[nearest])]
     closest = raw_sorted[firsts][rslot]
     rng = np.linalg.norm(closest, axis=1)
     # object centre: L-shape rectangle, completed to a vehicle where only one side shows

@@ -92,6 +92,15 @@ def cell_keys(xyz: np.ndarray, size: float) -> np.ndarray:
     return key
 
 
+def run_starts(values: np.ndarray) -> np.ndarray:
+    """Indices where a new value starts in sorted ``values`` (0 first; empty for empty)."""
+    new = np.empty(len(values), dtype=bool)
+    if len(values):
+        new[0] = True
+        np.not_equal(values[1:], values[:-1], out=new[1:])
+    return np.flatnonzero(new)
+
+
 def voxel_downsample(xyz: np.ndarray, size: float) -> Voxels:
     """Mean of the points in each ``size``-metre voxel (what Open3D's voxel_down_sample does);
     voxels in key order. Works for any number of columns (bird's-eye cells on N×2)."""

@@ -36,7 +36,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from services.lidar.cloud import voxel_downsample
+from services.lidar.cloud import run_starts, voxel_downsample
 
 
 def compact(labels: np.ndarray) -> np.ndarray:
@@ -92,7 +92,7 @@ class RadiusGraph:
         # in row order, which every connected-components call relies on (``_components``);
         # a stable sort of 16-bit row numbers is a radix sort, a few times faster
         rows = pairs[:, 0].astype(np.uint16) if len(xyz) <= 2**16 else pairs[:, 0]
-        pairs = pairs[np.argsort(rows, kind="stable")]
+        pairs = np.take(pairs, np.argsort(rows, kind="stable"), axis=0)
         i, j = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
         x, y, z = (np.ascontiguousarray(xyz[:, k]) for k in range(3))
         bev2 = (x[i] - x[j]) ** 2 + (y[i] - y[j]) ** 2
@@ -184,7 +184,7 @@ def footprints(xy: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
         return out
     order = keep[np.argsort(labels[keep])]
     lab = labels[order]
-    first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+    first = run_starts(lab)
     c, s = np.cos(_FOOTPRINT_ANGLES), np.sin(_FOOTPRINT_ANGLES)
     pts = np.take(xy, order, axis=0)
     a = pts @ np.stack([c, s])  # N × angles

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from services.lidar.cloud import cell_keys
+from services.lidar.cloud import cell_keys, run_starts
 
 REFINE_SAMPLE = 2000  # points the ground's refit uses at most
 SCORE_SAMPLE = 1000  # points a RANSAC hypothesis is scored on
@@ -49,12 +49,12 @@ def envelope(xyz: np.ndarray, cell: float, lowest: bool) -> np.ndarray:
     key = cell_keys(xyz[:, :2], cell)
     order = np.argsort(key)
     k = key[order]
-    first = np.flatnonzero(np.r_[True, k[1:] != k[:-1]])
+    first = run_starts(k)
     z = xyz[:, 2][order] if lowest else -xyz[:, 2][order]
-    best = np.repeat(np.minimum.reduceat(z, first), np.diff(np.r_[first, len(k)]))
+    best = np.repeat(np.minimum.reduceat(z, first), np.diff(first, append=len(k)))
     is_best = np.flatnonzero(z == best)
     run = np.searchsorted(first, is_best, side="right") - 1
-    return order[is_best[np.r_[True, run[1:] != run[:-1]]]]
+    return order[is_best[run_starts(run)]]
 
 
 def _lstsq_plane(xyz: np.ndarray) -> tuple[np.ndarray, float]:

@@ -130,16 +130,13 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         if p.wall_removal:
             obstacle &= ~_walls(pts, heights, obstacle, ceiling_heights, p)
         idx = np.flatnonzero(obstacle)
+        obstacle_pts = np.take(pts, idx, axis=0)
+        obstacle_weights = vox.counts[idx].astype(np.float64)
         labels = np.full(len(pts), -1, dtype=np.intp)
-        labels[idx] = cluster_points(
-            pts[idx], vox.counts[idx].astype(np.float64), eps=p.eps, min_samples=p.min_samples,
-            voxel=p.cluster_voxel, recluster_eps=p.recluster_eps,
-            max_length=p.split_max_length, max_width=p.split_max_width,
-            group_gap=p.group_gap, group_min_share=p.group_min_share,
-        )
+        labels[idx] = _cluster(obstacle_pts, obstacle_weights, p)
         if p.hang_split:
-            labels[idx] = _split_hanging(pts[idx], heights[idx], vox.counts[idx].astype(np.float64),
-                                         labels[idx], p)
+            labels[idx] = _split_hanging(obstacle_pts, heights[idx], obstacle_weights, labels[idx],
+                                         p)
     with timer.stage("boxes"):
         clusters = describe_all(pts, vox.counts.astype(np.float64), labels, raw,
                                 labels[vox.inverse], heights, p)
@@ -166,6 +163,15 @@ def _airborne(raw: np.ndarray, points: np.ndarray, keep: np.ndarray, p: LidarPar
                             range_jump=p.dust_range_jump)
 
 
+def _cluster(pts: np.ndarray, weights: np.ndarray, p: LidarParams) -> np.ndarray:
+    """``cluster.cluster_points`` with the stage's parameters."""
+    return cluster_points(
+        pts, weights, eps=p.eps, min_samples=p.min_samples, voxel=p.cluster_voxel,
+        recluster_eps=p.recluster_eps, max_length=p.split_max_length,
+        max_width=p.split_max_width, group_gap=p.group_gap, group_min_share=p.group_min_share,
+    )
+
+
 def _split_hanging(pts: np.ndarray, heights: np.ndarray, weights: np.ndarray, labels: np.ndarray,
                    p: LidarParams) -> np.ndarray:
     """Labels with each tall cluster's hanging part (``structure.hanging_points``) kept as
@@ -174,14 +180,12 @@ def _split_hanging(pts: np.ndarray, heights: np.ndarray, weights: np.ndarray, la
                           cell=p.cluster_voxel)
     if not hang.any():
         return labels
-    rest = np.isin(labels, np.unique(labels[hang])) & ~hang
+    tall = np.zeros(int(labels.max()) + 2, dtype=bool)  # by label + 1: noise is row 0
+    tall[labels[hang] + 1] = True
+    rest = tall[labels + 1] & ~hang
     out = labels.copy()
     if rest.any():
-        sub = cluster_points(
-            pts[rest], weights[rest], eps=p.eps, min_samples=p.min_samples, voxel=p.cluster_voxel,
-            recluster_eps=p.recluster_eps, max_length=p.split_max_length,
-            max_width=p.split_max_width, group_gap=p.group_gap, group_min_share=p.group_min_share,
-        )
+        sub = _cluster(np.compress(rest, pts, axis=0), np.compress(rest, weights), p)
         out[rest] = np.where(sub >= 0, sub + int(labels.max()) + 1, -1)
     return compact(out)
 
@@ -193,13 +197,14 @@ def _walls(pts: np.ndarray, heights: np.ndarray, obstacle: np.ndarray,
     tall = tall_points(pts, heights, obstacle, solid, ceiling_heights, cell=p.wall_cell,
                        high=p.wall_high, min_drop=p.wall_min_drop, beyond=p.wall_beyond,
                        resolution_deg=p.vertical_resolution_deg)
-    walls = fit_walls(column_means(pts[tall, :2], p.wall_cell), band=p.wall_band,
-                      min_length=p.wall_min_length, max_gap=p.wall_max_gap, min_points=p.wall_min_points,
+    columns = column_means(np.compress(tall, pts[:, :2], axis=0), p.wall_cell)
+    walls = fit_walls(columns, band=p.wall_band, min_length=p.wall_min_length,
+                      max_gap=p.wall_max_gap, min_points=p.wall_min_points,
                       max_walls=p.wall_max_count, iterations=p.wall_iterations, seed=p.seed)
     out = np.zeros(len(pts), dtype=bool)
     if walls:
         idx = np.flatnonzero(obstacle)
-        out[idx] = near_walls(pts[idx, :2], walls, p.wall_band)
+        out[idx] = near_walls(np.take(pts[:, :2], idx, axis=0), walls, p.wall_band)
     return out
 
 

@@ -227,7 +227,8 @@ def _work_size(width: int, height: int, config: FloorConfig) -> tuple[int, int]:
 
 def _component_touching(mask: np.ndarray, seed: np.ndarray) -> np.ndarray:
     """The connected components of ``mask`` that overlap ``seed`` (both uint8 0/255)."""
-    n, labels = cv2.connectedComponents(mask, connectivity=4)
+    n, found = cv2.connectedComponents(mask, connectivity=4)
+    labels = np.asarray(found, dtype=np.int32)  # OpenCV's labels are int32: no copy
     keep = np.zeros(n, np.uint8)  # a lookup table label → 0/255 (no full-frame isin)
     keep[labels[cv2.bitwise_and(seed, mask) > 0]] = 255
     keep[0] = 0
@@ -523,7 +524,8 @@ def find_obstacles(
     extent, floor = full_extent[box], floor[box]
     not_floor = cv2.bitwise_not(floor)
     evidence = cv2.morphologyEx(cv2.bitwise_and(extent, not_floor), cv2.MORPH_OPEN, _kernel(3))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
+    n, found, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
+    labels = np.asarray(found, dtype=np.int32)  # OpenCV's labels are int32: no copy
     # the columns in which a blob stands on the floor (a floor pixel right below it); where
     # the floor ends only because the prior's range does, nothing stands
     standing = cv2.bitwise_and(evidence[:-1], floor[1:])
@@ -550,7 +552,8 @@ def find_obstacles(
     evidence = cv2.bitwise_and(cv2.bitwise_and(drawn, cv2.dilate(extent, _kernel(5))), not_floor)
     evidence = cv2.morphologyEx(evidence, cv2.MORPH_OPEN, _kernel(c.open_kernel))
     evidence = cv2.morphologyEx(evidence, cv2.MORPH_CLOSE, _kernel(c.close_kernel))
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
+    n, found, stats, _ = cv2.connectedComponentsWithStats(evidence, connectivity=8)
+    labels = np.asarray(found, dtype=np.int32)  # OpenCV's labels are int32: no copy
     if n > 1:
         full = np.zeros((h, w), np.int32)
         full[box] = labels

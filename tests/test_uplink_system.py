@@ -94,7 +94,11 @@ def test_server_unreachable_for_30_s_then_everything_arrives(
         down_at = time.monotonic()
         stream.start(100, 300)  # reports keep coming while the server is away
         stream.join()
-        wait_for(lambda: outbox_counts(outbox, capsys)["pending"] == 200, 20, "200 held in the outbox")
+        # every report is in the outbox; pending are the 200 sent while the server is down,
+        # plus any of the first 100 whose ack the kill cut off (stored, but not known to be)
+        wait_for(lambda: sum(outbox_counts(outbox, capsys)[k] for k in ("pending", "delivered"))
+                 == 300, 20, "all 300 in the outbox")
+        assert outbox_counts(outbox, capsys)["pending"] >= 200
         time.sleep(max(0.0, OUTAGE_S - (time.monotonic() - down_at)))  # the outage itself
         assert len(stored_ids(db)) == 100
         start_router(procs, server_port, "--scope", "center")

@@ -4,7 +4,7 @@ A LiDAR scan is processed with hundreds of temporary numpy arrays of 0.1–5 MB.
 malloc serves blocks over its mmap threshold (128 KiB at start, raised only as large
 blocks are freed) with fresh pages from the kernel and returns the top of the heap once
 more than the trim threshold lies free there, so every scan faults the same pages in
-again: 700–1,300 page faults a scan on the KITTI frames, about 2 ms of kernel time a scan
+again: 600–1,300 page faults a scan on the KITTI frames, about 2 ms of kernel time a scan
 on this project's virtual machines, and an element-wise operation on a fresh 300 kB array
 runs 4× slower than on a reused one. Fixing both thresholds keeps those pages in the
 process (5 faults a scan); the cost is holding up to ``trim_threshold`` of freed memory

@@ -83,9 +83,10 @@ def _edge_distance(c: np.ndarray, first: np.ndarray, run: np.ndarray) -> np.ndar
 
 
 def _closeness(u: np.ndarray, v: np.ndarray, delta: np.ndarray, first: np.ndarray,
-               size: np.ndarray) -> np.ndarray:
+               run: np.ndarray) -> np.ndarray:
     """Closeness score (runs × angles) of each run at each angle of ``delta``, the points
-    given already rotated to their run's base angle (``u``, ``v``).
+    given already rotated to their run's base angle (``u``, ``v``); ``run`` is each point's
+    run, ``first`` each run's first point.
 
     Points near an edge of the run's bounding rectangle at that angle score high, so the
     best angle lines the edges up with the visible sides (an L, or one straight side).
@@ -94,7 +95,6 @@ def _closeness(u: np.ndarray, v: np.ndarray, delta: np.ndarray, first: np.ndarra
     """
     cos, sin = np.cos(delta).astype(np.float32), np.sin(delta).astype(np.float32)
     uf, vf = u.astype(np.float32)[:, None], v.astype(np.float32)[:, None]
-    run = np.repeat(np.arange(len(first)), size)
     d = np.minimum(_edge_distance(uf * cos + vf * sin, first, run),
                    _edge_distance(vf * cos - uf * sin, first, run))
     return np.add.reduceat(1.0 / np.maximum(d, np.float32(_CLOSENESS_FLOOR)), first)
@@ -111,14 +111,13 @@ def lshape_yaws(xy: np.ndarray, groups: Groups, step_deg: float) -> np.ndarray:
     keep = rank % np.repeat(stride, groups.size) == 0
     run = groups.run()[keep]
     pts = np.take(xy, np.compress(keep, groups.order), axis=0)
-    first = run_starts(run)
-    size = np.diff(first, append=len(run))
+    first = run_starts(run)  # every cluster keeps its first point: run is 0, 1, 2, …
     coarse_step = max(_LSHAPE_COARSE_DEG, step_deg)
     coarse = np.radians(np.arange(0.0, 90.0, coarse_step))
-    best = coarse[np.argmax(_closeness(pts[:, 0], pts[:, 1], coarse, first, size), axis=1)]
+    best = coarse[np.argmax(_closeness(pts[:, 0], pts[:, 1], coarse, first, run), axis=1)]
     u, v = _rotate(pts[:, 0], pts[:, 1], best[run])
     fine = np.radians(np.arange(-coarse_step + step_deg, coarse_step, step_deg))
-    score = _closeness(u, v, fine, first, size)
+    score = _closeness(u, v, fine, first, run)
     return np.mod(best + fine[np.argmax(score, axis=1)], np.pi / 2)
 
 

@@ -105,21 +105,19 @@ class RadiusGraph:
         return RadiusGraph(self.n, self.radius if bev else radius, self.i[keep], self.j[keep],
                            self.dist[keep], self.dist_bev[keep])
 
-    def dbscan(self, weights: np.ndarray, min_samples: float, members: np.ndarray | None = None,
-               labels: np.ndarray | None = None) -> np.ndarray:
+    def dbscan(self, weights: np.ndarray, min_samples: float,
+               within: np.ndarray | None = None) -> np.ndarray:
         """DBSCAN labels over the pairs.
 
-        Points outside ``members`` (a mask over the points) are left out: label -1. With
-        ``labels``, only pairs inside one labelled cluster count: each new cluster lies
-        within one old one.
+        With ``within`` (cluster labels, -1 for points left out), only pairs inside one of
+        those clusters count, so each new cluster lies within one old one, and the points
+        left out get label -1.
         """
         n, i, j, dist = self.n, self.i, self.j, self.dist
-        of_members = labels is not None and members is not None  # then so is every pair
-        if labels is not None:
-            same = labels[i] == labels[j]
-            if members is not None:
-                same &= members[i]  # then also j: both lie in one cluster
-            keep = np.flatnonzero(same)
+        members = None
+        if within is not None:
+            members = within >= 0
+            keep = np.flatnonzero((within[i] == within[j]) & members[i])  # then also j
             i, j, dist = i[keep], j[keep], dist[keep]
         w = weights if members is None else np.where(members, weights, 0.0)
         core = w + np.bincount(i, w[j], n) + np.bincount(j, w[i], n) >= min_samples
@@ -130,12 +128,7 @@ class RadiusGraph:
         comp = _components(i[both], j[both], n)
         out = np.where(core, comp, -1)
         # a border point (not core, a core neighbour) takes its nearest core neighbour's label
-        to_core = cj & ~ci
-        from_core = ci & ~cj
-        if members is not None and not of_members:
-            to_core &= members[i]
-            from_core &= members[j]
-        to_core, from_core = np.flatnonzero(to_core), np.flatnonzero(from_core)
+        to_core, from_core = np.flatnonzero(cj & ~ci), np.flatnonzero(ci & ~cj)
         border = np.concatenate([i[to_core], j[from_core]])
         anchor = np.concatenate([j[to_core], i[from_core]])
         pick = _nearest(border, np.concatenate([dist[to_core], dist[from_core]]), n)
@@ -235,7 +228,7 @@ def _split(
     members = (labels >= 0) & candidates[np.maximum(labels, 0)]
     if not members.any():
         return labels
-    sub = fine.dbscan(weights, min_samples, members, labels)
+    sub = fine.dbscan(weights, min_samples, np.where(members, labels, -1))
     n_sub = int(sub.max()) + 1
     if n_sub < 2:
         return labels

@@ -135,8 +135,8 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         labels = np.full(len(pts), -1, dtype=np.intp)
         labels[idx] = _cluster(obstacle_pts, obstacle_weights, p)
         if p.hang_split:
-            labels[idx] = _split_hanging(obstacle_pts, heights[idx], obstacle_weights, labels[idx],
-                                         p)
+            labels[idx] = _split_hanging(obstacle_pts, heights[idx], obstacle_weights,
+                                         labels[idx], p)
     with timer.stage("boxes"):
         clusters = describe_all(pts, vox.counts.astype(np.float64), labels, raw,
                                 labels[vox.inverse], heights, p)

@@ -23,7 +23,10 @@ from pydantic_core import PydanticCustomError, core_schema
 #: anything is allocated. 64 Mi elements = 256 MiB of float32.
 MAX_ARRAY_ELEMENTS = 64 * 1024 * 1024
 
+#: The one pattern of every id that becomes a key chunk (robot, service, sensor, report).
 ID_PATTERN = r"^[a-z0-9_-]+$"
+#: The robot id used wherever none is configured (one robot on its own, tests, the demo).
+DEFAULT_ROBOT_ID = "r1"
 
 Vec2 = tuple[float, float]
 Vec3 = tuple[float, float, float]

@@ -8,10 +8,33 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from typing import Generic, Literal, TypeVar
+
+from common.messages import (
+    ID_PATTERN,
+    REPORT_KINDS,
+    Calibration,
+    Clusters,
+    CompressedImage,
+    Detections,
+    FloorAssessment,
+    FusedObjects,
+    LaserScan,
+    Message,
+    Odometry,
+    Openings,
+    PointCloud,
+    Report,
+    ServiceStats,
+    TraversabilityGrid,
+)
 
 ROOT = "sar"
 CENTER = "center"
-_CHUNK = re.compile(r"^[a-z0-9_-]+$")
+_CHUNK = re.compile(ID_PATTERN)
+M = TypeVar("M", bound=Message)
+#: ``sensor``: drop under congestion, express; ``events``: block, reliable (see common.node).
+QoS = Literal["sensor", "events"]
 
 
 class InvalidKey(ValueError):
@@ -39,62 +62,141 @@ def _robot(robot: str) -> str:
     return f"{ROOT}/{_chunk(robot, 'robot id')}"
 
 
+# --- typed topics ------------------------------------------------------------------
+
+#: What each ``{name}`` chunk of a pattern is, for error messages.
+_PART_NAMES = {"robot": "robot id", "cam": "camera name", "lidar": "lidar name",
+               "service": "service name", "kind": "report kind"}
+
+
+@dataclass(frozen=True)
+class Topic(Generic[M]):
+    """One typed key of the space: its pattern and message kind, declared once (KEY_TABLE).
+
+    ``key(robot=..., cam=...)`` fills the pattern's ``{name}`` chunks (``*`` subscribes to
+    all of them); services declare publishers and subscriptions with topics, so a key and
+    the kind it carries never drift apart. ``qos`` is how the topic is published.
+    """
+
+    pattern: str
+    kind: type[M]
+    producer: str
+    doc: str
+    qos: QoS = "sensor"
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return tuple(c[1:-1] for c in self.pattern.split("/") if c.startswith("{"))
+
+    def key(self, **parts: str) -> str:
+        """The key expression with every ``{name}`` filled; InvalidKey names a bad part."""
+        missing = [name for name in self.parts if name not in parts]
+        extra = sorted(set(parts) - set(self.parts))
+        if missing or extra:
+            raise InvalidKey(f"{self.pattern}: missing part(s) {missing}, unknown part(s) {extra}")
+        out = []
+        for chunk in self.pattern.split("/"):
+            if chunk.startswith("{"):
+                name = chunk[1:-1]
+                what = _PART_NAMES.get(name, name)
+                chunk = _report_kind(parts[name]) if name == "kind" else _chunk(parts[name], what)
+            out.append(chunk)
+        return "/".join(out)
+
+    def row(self) -> tuple[str, str, str, str]:
+        """This topic's KEY_TABLE row."""
+        return self.pattern, self.kind.KIND, self.producer, self.doc
+
+
+def _report_kind(kind: str) -> str:
+    if kind != "*" and kind not in REPORT_KINDS:
+        raise InvalidKey(f"invalid report kind {kind!r}; one of {', '.join(REPORT_KINDS)}")
+    return kind
+
+
+CAMERA_IMAGE = Topic("sar/{robot}/sensor/camera/{cam}/image", CompressedImage,
+                     "camera driver, replay", "JPEG camera frame")
+LIDAR3D_POINTS = Topic("sar/{robot}/sensor/lidar3d/{lidar}/points", PointCloud,
+                       "lidar3d driver, replay", "float32 N×4 scan (x y z intensity), sensor frame")
+LIDAR2D_SCAN = Topic("sar/{robot}/sensor/lidar2d/{lidar}/scan", LaserScan,
+                     "lidar2d driver, replay", "2D range scan")
+ODOM = Topic("sar/{robot}/sensor/odom", Odometry, "odom driver, replay",
+             "pose of base in the site frame")
+CALIB = Topic("sar/{robot}/calib", Calibration,
+              "the robot's calibration owner (driver or replay), queryable",
+              "intrinsics and sensor transforms")
+DETECTIONS = Topic("sar/{robot}/perception/vision/detections", Detections, "vision",
+                   "detector boxes with image quality")
+FLOOR = Topic("sar/{robot}/perception/vision/floor", FloorAssessment, "vision",
+              "floor accessibility and obstacles on it")
+VISION_DEBUG = Topic("sar/{robot}/debug/vision/overlay", CompressedImage, "vision (when enabled)",
+                     "annotated overlay image")
+CLUSTERS = Topic("sar/{robot}/perception/lidar/clusters", Clusters, "lidar",
+                 "clusters with ground/ceiling planes and hazards")
+GRID = Topic("sar/{robot}/perception/lidar/grid", TraversabilityGrid, "lidar", "traversability grid")
+FUSED_OBJECTS = Topic("sar/{robot}/fusion/objects", FusedObjects, "fusion", "fused, tracked objects")
+OPENINGS = Topic("sar/{robot}/fusion/openings", Openings, "fusion",
+                 "doors/windows: open or closed, width")
+REPORT = Topic("sar/{robot}/report/{kind}", Report, "fusion → uplink",
+               "victim, obstacle, inaccessible, opening or hazard report", qos="events")
+STATS = Topic("sar/{robot}/stats/{service}", ServiceStats, "every service (queryable)",
+              "counters and timings")
+
+
 # --- robot-side keys -----------------------------------------------------------------
 
 def camera_image(robot: str, cam: str = "front") -> str:
-    return f"{_robot(robot)}/sensor/camera/{_chunk(cam, 'camera name')}/image"
+    return CAMERA_IMAGE.key(robot=robot, cam=cam)
 
 
 def lidar3d_points(robot: str, lidar: str = "top") -> str:
-    return f"{_robot(robot)}/sensor/lidar3d/{_chunk(lidar, 'lidar name')}/points"
+    return LIDAR3D_POINTS.key(robot=robot, lidar=lidar)
 
 
 def lidar2d_scan(robot: str, lidar: str = "front") -> str:
-    return f"{_robot(robot)}/sensor/lidar2d/{_chunk(lidar, 'lidar name')}/scan"
+    return LIDAR2D_SCAN.key(robot=robot, lidar=lidar)
 
 
 def odom(robot: str) -> str:
-    return f"{_robot(robot)}/sensor/odom"
+    return ODOM.key(robot=robot)
 
 
 def calib(robot: str) -> str:
-    return f"{_robot(robot)}/calib"
+    return CALIB.key(robot=robot)
 
 
 def detections(robot: str) -> str:
-    return f"{_robot(robot)}/perception/vision/detections"
+    return DETECTIONS.key(robot=robot)
 
 
 def floor(robot: str) -> str:
-    return f"{_robot(robot)}/perception/vision/floor"
+    return FLOOR.key(robot=robot)
 
 
 def vision_debug(robot: str) -> str:
-    return f"{_robot(robot)}/debug/vision/overlay"
+    return VISION_DEBUG.key(robot=robot)
 
 
 def clusters(robot: str) -> str:
-    return f"{_robot(robot)}/perception/lidar/clusters"
+    return CLUSTERS.key(robot=robot)
 
 
 def grid(robot: str) -> str:
-    return f"{_robot(robot)}/perception/lidar/grid"
+    return GRID.key(robot=robot)
 
 
 def fused_objects(robot: str) -> str:
-    return f"{_robot(robot)}/fusion/objects"
+    return FUSED_OBJECTS.key(robot=robot)
 
 
 def openings(robot: str) -> str:
-    return f"{_robot(robot)}/fusion/openings"
+    return OPENINGS.key(robot=robot)
 
 
 def report(robot: str, kind: str) -> str:
-    from common.messages import REPORT_KINDS
-
-    if kind not in REPORT_KINDS:
+    if kind == "*":
         raise InvalidKey(f"invalid report kind {kind!r}; one of {', '.join(REPORT_KINDS)}")
-    return f"{_robot(robot)}/report/{kind}"
+    return REPORT.key(robot=robot, kind=kind)
 
 
 def reports(robot: str = "*") -> str:
@@ -107,15 +209,11 @@ def alive(robot: str, service: str) -> str:
 
 
 def stats(robot: str, service: str) -> str:
-    return f"{_robot(robot)}/stats/{_chunk(service, 'service name')}"
+    return STATS.key(robot=robot, service=service)
 
 
 def all_alive() -> str:
     return f"{ROOT}/*/alive/*"
-
-
-def all_stats() -> str:
-    return f"{ROOT}/*/stats/*"
 
 
 # --- control center ------------------------------------------------------------------
@@ -162,30 +260,10 @@ class ParsedKey:
 #: Every key of the space: pattern (``{name}`` marks a chunk), message kind, producer, doc.
 #: ``docs/key-space.md`` is checked against this table by the tests.
 KEY_TABLE: tuple[tuple[str, str, str, str], ...] = (
-    ("sar/{robot}/sensor/camera/{cam}/image", "CompressedImage", "camera driver, replay",
-     "JPEG camera frame"),
-    ("sar/{robot}/sensor/lidar3d/{lidar}/points", "PointCloud", "lidar3d driver, replay",
-     "float32 N×4 scan (x y z intensity), sensor frame"),
-    ("sar/{robot}/sensor/lidar2d/{lidar}/scan", "LaserScan", "lidar2d driver, replay",
-     "2D range scan"),
-    ("sar/{robot}/sensor/odom", "Odometry", "odom driver, replay", "pose of base in the site frame"),
-    ("sar/{robot}/calib", "Calibration", "the robot's calibration owner (driver or replay), queryable",
-     "intrinsics and sensor transforms"),
-    ("sar/{robot}/perception/vision/detections", "Detections", "vision",
-     "detector boxes with image quality"),
-    ("sar/{robot}/perception/vision/floor", "FloorAssessment", "vision",
-     "floor accessibility and obstacles on it"),
-    ("sar/{robot}/debug/vision/overlay", "CompressedImage", "vision (when enabled)",
-     "annotated overlay image"),
-    ("sar/{robot}/perception/lidar/clusters", "Clusters", "lidar",
-     "clusters with ground/ceiling planes and hazards"),
-    ("sar/{robot}/perception/lidar/grid", "TraversabilityGrid", "lidar", "traversability grid"),
-    ("sar/{robot}/fusion/objects", "FusedObjects", "fusion", "fused, tracked objects"),
-    ("sar/{robot}/fusion/openings", "Openings", "fusion", "doors/windows: open or closed, width"),
-    ("sar/{robot}/report/{kind}", "Report", "fusion → uplink",
-     "victim, obstacle, inaccessible, opening or hazard report"),
+    *(t.row() for t in (CAMERA_IMAGE, LIDAR3D_POINTS, LIDAR2D_SCAN, ODOM, CALIB, DETECTIONS,
+                        FLOOR, VISION_DEBUG, CLUSTERS, GRID, FUSED_OBJECTS, OPENINGS, REPORT)),
     ("sar/{robot}/alive/{service}", "liveliness token", "every service", "present while the service runs"),
-    ("sar/{robot}/stats/{service}", "ServiceStats", "every service (queryable)", "counters and timings"),
+    STATS.row(),
     ("sar/center/ingest/{robot}", "Report → IngestAck", "center (queryable)",
      "a robot's uplink delivers a report; the reply comes after the commit"),
     ("sar/center/alive/{service}", "liveliness token", "center services", "present while they run"),

@@ -54,8 +54,9 @@ from common.config import NodeSettings  # noqa: E402
 from common.messages import Header, IngestAck, Report  # noqa: E402
 from common.net import free_port
 from common.node import get, open_session  # noqa: E402
-from services.center.params import parse_params  # noqa: E402
-from services.center.store import OBJECT_QUERIES, Store  # noqa: E402
+from services.center.schema import OBJECT_QUERIES  # noqa: E402
+from services.center.selector import parse_selector  # noqa: E402
+from services.center.store import Store  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 KINDS = ("victim", "obstacle", "opening", "inaccessible", "hazard")
@@ -161,7 +162,7 @@ def store_queries(db: Path, n: int) -> dict[str, list[float]]:
         name = key.split("/")[0]
         for _ in range(n):
             t0 = time.perf_counter()
-            p = parse_params(raw, key=key, default_limit=500 if name == "map" else 100)
+            p = parse_selector(raw, key=key, default_limit=500 if name == "map" else 100)
             if name in OBJECT_QUERIES:
                 store.objects(name, p)
             elif name == "incidents":

@@ -1,16 +1,13 @@
 """What keeps the center's replies cheap: the reply cache (valid for one store generation,
-bounded in bytes) and the timing windows behind ``stats``."""
+bounded in bytes). The timing windows behind ``stats`` are the runtime's (tests/test_node.py)."""
 
 from __future__ import annotations
 
-import random
-
-import numpy as np
-
-from services.center.service import JSON, Metrics, Reply, ReplyCache
+from services.center.cache import Encoded, ReplyCache
+from services.center.service import JSON
 
 
-def replies(n: int, tag: str = "x") -> list[Reply]:
+def replies(n: int, tag: str = "x") -> list[Encoded]:
     return [("sar/center/victims", tag.encode() * n, JSON)]
 
 
@@ -41,16 +38,3 @@ def test_the_oldest_replies_go_first_when_the_budget_is_reached() -> None:
     assert [c.get(k, 1) is not None for k in "bcd"] == [True, True, True]
     c.put("huge", 1, replies(101))
     assert c.get("huge", 1) is None and c.get("b", 1) is not None, "too big alone: not kept"
-
-
-def test_timing_quantiles_are_numpys_over_the_last_window() -> None:
-    rng = random.Random(7)
-    for n in (1, 2, 5, 64, 65, 200):
-        values = [rng.expovariate(1.0) for _ in range(n)]
-        m = Metrics(size=64)
-        for v in values:
-            m.timing("query_map_ms", v)
-        want = np.percentile(values[-64:], [50, 99])
-        assert m.snapshot()["query_map_ms"] == {
-            "p50": round(float(want[0]), 3), "p99": round(float(want[1]), 3), "n": n}
-    assert Metrics().snapshot() == {}

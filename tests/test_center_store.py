@@ -13,8 +13,9 @@ from typing import Any
 import pytest
 
 from common.messages import Header, Report
+from common.node import QueryError
 from services.center.geo import GeoOrigin
-from services.center.params import Params, QueryError, parse_params
+from services.center.selector import Selector, parse_selector
 from services.center.store import Store
 
 T0 = 1_700_000_000.0
@@ -36,8 +37,8 @@ def store(tmp_path: Path) -> Iterator[Store]:
     s.close()
 
 
-def q(**raw: str) -> Params:
-    return parse_params(raw, key="test", now=T0 + 1000)
+def q(**raw: str) -> Selector:
+    return parse_selector(raw, key="test", now=T0 + 1000)
 
 
 def test_a_retried_report_is_stored_once_and_marked_duplicate(store: Store) -> None:
@@ -183,9 +184,9 @@ def test_time_robot_limit_filters(store: Store) -> None:
     for i in range(10):
         store.ingest([report(pos=(i * 5.0, 0, 0), robot="r1" if i % 2 else "r2")], now=T0 + i * 100)
     now = T0 + 1000
-    newest = store.objects("victims", parse_params({"since": "350"}, key="k", now=now))
+    newest = store.objects("victims", parse_selector({"since": "350"}, key="k", now=now))
     assert [v["last_seen"] for v in newest] == [T0 + 900, T0 + 800, T0 + 700]
-    window = store.objects("victims", parse_params({"since": "500", "until": "250"}, key="k", now=now))
+    window = store.objects("victims", parse_selector({"since": "500", "until": "250"}, key="k", now=now))
     assert [v["last_seen"] for v in window] == [T0 + 700, T0 + 600, T0 + 500]
     by_r1 = store.objects("victims", q(robot="r1"))
     assert len(by_r1) == 5 and all(v["robots"] == ["r1"] for v in by_r1)
@@ -197,9 +198,9 @@ def test_robot_filter_uses_that_robots_sightings(store: Store) -> None:
     store.ingest([report(pos=(0, 0, 0), robot="r1")], now=T0)
     store.ingest([report(pos=(0.1, 0, 0), robot="r2")], now=T0 + 500)
     now = T0 + 1000
-    recent_r1 = store.objects("victims", parse_params({"since": "600", "robot": "r1"}, key="k", now=now))
+    recent_r1 = store.objects("victims", parse_selector({"since": "600", "robot": "r1"}, key="k", now=now))
     assert recent_r1 == [], "r1 saw it 1000 s ago, even if r2 saw it since"
-    assert len(store.objects("victims", parse_params({"since": "600", "robot": "r2"}, key="k",
+    assert len(store.objects("victims", parse_selector({"since": "600", "robot": "r2"}, key="k",
                                                      now=now))) == 1
 
 

@@ -6,19 +6,20 @@ from datetime import UTC, datetime
 
 import pytest
 
-from services.center.params import ALL_PARAMS, QueryError, moves_with_clock, parse_params, parse_time
+from common.node import QueryError
+from services.center.selector import PARAMETERS, moves_with_clock, parse_selector, parse_time
 
 NOW = 1_700_000_000.0
 
 
 def test_defaults_when_no_parameter_is_given() -> None:
-    p = parse_params({}, key="sar/center/victims", now=NOW)
+    p = parse_selector({}, key="sar/center/victims", now=NOW)
     assert (p.since, p.until, p.robot, p.kind, p.bbox, p.format) == (None, None, None, None, None, "json")
     assert p.limit == 100
 
 
 def test_seconds_ago_and_iso_times() -> None:
-    p = parse_params({"since": "600", "until": "2023-11-14T22:13:20Z"}, key="k", now=NOW)
+    p = parse_selector({"since": "600", "until": "2023-11-14T22:13:20Z"}, key="k", now=NOW)
     assert p.since == NOW - 600
     assert p.until == datetime(2023, 11, 14, 22, 13, 20, tzinfo=UTC).timestamp()
 
@@ -31,7 +32,7 @@ def test_iso_time_without_zone_is_utc() -> None:
 
 
 def test_all_parameters_together() -> None:
-    p = parse_params({"since": "60", "robot": "r2", "kind": "door", "limit": "7",
+    p = parse_selector({"since": "60", "robot": "r2", "kind": "door", "limit": "7",
                       "bbox": "5,-2,1,3", "format": "msgpack"}, key="k", now=NOW)
     assert p.robot == "r2" and p.kind == "door" and p.limit == 7 and p.format == "msgpack"
     assert p.bbox == (1.0, -2.0, 5.0, 3.0), "corners in any order give the same box"
@@ -55,23 +56,23 @@ def test_all_parameters_together() -> None:
 ])
 def test_bad_parameters_say_what_is_wrong(raw: dict[str, str], says: str) -> None:
     with pytest.raises(QueryError) as err:
-        parse_params(raw, key="sar/center/victims", now=NOW)
+        parse_selector(raw, key="sar/center/victims", now=NOW)
     assert says in str(err.value)
 
 
 def test_a_key_restricts_parameters_and_kinds() -> None:
     with pytest.raises(QueryError, match="sar/center/stats: unknown parameter.*accepted: format"):
-        parse_params({"limit": "3"}, key="sar/center/stats", allowed=frozenset({"format"}))
+        parse_selector({"limit": "3"}, key="sar/center/stats", allowed=frozenset({"format"}))
     with pytest.raises(QueryError, match="kind='boat' for sar/center/robots: one of offline, online"):
-        parse_params({"kind": "boat"}, key="sar/center/robots", kinds=frozenset({"online", "offline"}))
-    assert parse_params({"kind": "online"}, key="k", kinds=frozenset({"online"})).kind == "online"
-    assert "bbox" in ALL_PARAMS
+        parse_selector({"kind": "boat"}, key="sar/center/robots", kinds=frozenset({"online", "offline"}))
+    assert parse_selector({"kind": "online"}, key="k", kinds=frozenset({"online"})).kind == "online"
+    assert "bbox" in PARAMETERS
 
 
 def test_limit_bounds_are_settings() -> None:
-    assert parse_params({}, key="k", default_limit=500).limit == 500
+    assert parse_selector({}, key="k", default_limit=500).limit == 500
     with pytest.raises(QueryError, match="from 1 to 50"):
-        parse_params({"limit": "51"}, key="k", max_limit=50)
+        parse_selector({"limit": "51"}, key="k", max_limit=50)
 
 
 def test_only_seconds_ago_make_a_selector_move_with_the_clock() -> None:

@@ -14,20 +14,19 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Literal
 
+from common.messages import ID_PATTERN
+from common.node import QueryError
+
 #: Every parameter a center query understands; each key accepts a subset.
-ALL_PARAMS = frozenset({"since", "until", "robot", "kind", "limit", "bbox", "format"})
-_ID = re.compile(r"^[a-z0-9_-]+$")
+PARAMETERS = frozenset({"since", "until", "robot", "kind", "limit", "bbox", "format"})
+_ID = re.compile(ID_PATTERN)
 
 Format = Literal["json", "msgpack"]
 
 
-class QueryError(ValueError):
-    """A query's parameters are invalid; the message is meant for the person who sent it."""
-
-
 @dataclass(frozen=True)
-class Params:
-    """Checked parameters: times are UNIX seconds, ``bbox`` is (xmin, ymin, xmax, ymax)."""
+class Selector:
+    """Checked selector parameters: times are UNIX seconds, ``bbox`` is (xmin, ymin, xmax, ymax)."""
 
     since: float | None = None
     until: float | None = None
@@ -105,16 +104,16 @@ def _parse_id(name: str, value: str) -> str:
     return value
 
 
-def parse_params(
+def parse_selector(
     raw: Mapping[str, str],
     *,
     key: str,
-    allowed: frozenset[str] = ALL_PARAMS,
+    allowed: frozenset[str] = PARAMETERS,
     kinds: frozenset[str] | None = None,
     default_limit: int = 100,
     max_limit: int = 10_000,
     now: float | None = None,
-) -> Params:
+) -> Selector:
     """Check ``raw`` selector parameters for the query ``key``.
 
     ``kinds`` lists the values ``kind`` may take (None: any valid id). Raises
@@ -137,7 +136,7 @@ def parse_params(
     fmt = raw.get("format", "json")
     if fmt not in ("json", "msgpack"):
         raise QueryError(f"format={fmt!r}: one of json, msgpack")
-    return Params(
+    return Selector(
         since=since,
         until=until,
         robot=_parse_id("robot", raw["robot"]) if "robot" in raw else None,

@@ -7,7 +7,7 @@ anything else is refused with :class:`InvalidKey`, which says which part is wron
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Generic, Literal, TypeVar
 
 from common.messages import (
@@ -88,20 +88,26 @@ class Topic(Generic[M]):
     def parts(self) -> tuple[str, ...]:
         return tuple(c[1:-1] for c in self.pattern.split("/") if c.startswith("{"))
 
-    def key(self, **parts: str) -> str:
-        """The key expression with every ``{name}`` filled; InvalidKey names a bad part."""
-        missing = [name for name in self.parts if name not in parts]
-        extra = sorted(set(parts) - set(self.parts))
-        if missing or extra:
-            raise InvalidKey(f"{self.pattern}: missing part(s) {missing}, unknown part(s) {extra}")
+    def bind(self, **parts: str) -> Topic[M]:
+        """This topic with some ``{name}`` chunks filled (``bind(lidar="*")``)."""
+        unknown = sorted(set(parts) - set(self.parts))
+        if unknown:
+            raise InvalidKey(f"{self.pattern}: unknown part(s) {', '.join(unknown)}")
         out = []
         for chunk in self.pattern.split("/"):
-            if chunk.startswith("{"):
-                name = chunk[1:-1]
+            name = chunk[1:-1]
+            if chunk.startswith("{") and name in parts:
                 what = _PART_NAMES.get(name, name)
                 chunk = _report_kind(parts[name]) if name == "kind" else _chunk(parts[name], what)
             out.append(chunk)
-        return "/".join(out)
+        return replace(self, pattern="/".join(out))
+
+    def key(self, **parts: str) -> str:
+        """The key expression with every ``{name}`` filled; InvalidKey names a bad part."""
+        bound = self.bind(**parts)
+        if bound.parts:
+            raise InvalidKey(f"{self.pattern}: missing part(s) {', '.join(bound.parts)}")
+        return bound.pattern
 
     def row(self) -> tuple[str, str, str, str]:
         """This topic's KEY_TABLE row."""

@@ -671,8 +671,9 @@ class BatchQueryable:
     waiting ``window_s`` for more) and replies to each when the batch's work is done: the
     center's ingest acks after its group commit. See :meth:`Node.batch_queryable`.
 
-    At shutdown the queries already queued are still handled (the thread drains the
-    queue), and any the handler did not reply to get an error reply before they finish.
+    A failing handler's queries that got no reply get an error reply; at shutdown the
+    batch in hand is finished and the queries still queued are finished unanswered (an
+    uplink delivers those again).
     """
 
     def __init__(self, node: Node, key: str, handler: Callable[[list[IncomingQuery]], None],
@@ -694,7 +695,7 @@ class BatchQueryable:
 
     def _loop(self) -> None:
         stop = self._node._stop
-        while not (stop.is_set() and not len(self._queue)):
+        while not stop.is_set():
             queries = self._queue.take(self._max_batch, 0.1, self._window_s)
             if queries:
                 self._process([IncomingQuery.of(q) for q in queries])

@@ -14,15 +14,12 @@ center refused the report or could not store it) retries that report alone, with
 capped backoff. Nothing is ever given up.
 
 Reports published while the uplink was down are fetched from the caching publishers
-(``zenoh.ext`` advanced publishers, fusion's reports): the uplink watches their liveliness
-tokens (``<key>/@adv/pub/<zid>/<eid>/...``, with history, so publishers already running
-count) and queries each one's cache itself, all of it, after its live subscription is in
-place. zenoh-ext's own history retrieval is not used: in zenoh-ext 1.10 a live sample
-that reaches the advanced subscriber before the cached ones makes it drop every older
-sample of that publisher without a trace (measured: 3 of 12 late joins lost everything
-published before them). Between the live subscription and the cache, every report is
-seen at least once; report ids already in the outbox are ignored, so none is taken
-twice. The subscription keeps zenoh-ext's heartbeat recovery for samples lost later on.
+(``zenoh.ext`` advanced publishers, fusion's reports): the subscription is the runtime's
+history-keeping one (``history="all"``, :class:`common.node.Subscription`), which takes
+every report a caching publisher holds once its live subscription is in place, and
+recovers reports lost later on from the publishers' heartbeats. Between the live
+subscription and the caches every report is seen at least once; report ids already in the
+outbox are ignored, so none is taken twice.
 """
 
 from __future__ import annotations
@@ -35,7 +32,6 @@ from pathlib import Path
 from typing import Literal
 
 import zenoh
-import zenoh.ext
 from pydantic import Field
 
 from common import keys
@@ -43,14 +39,11 @@ from common import log as logs
 from common.codec import DecodeError, decode
 from common.config import NodeSettings
 from common.messages import IngestAck, Report
-from common.node import GetReply, Node
+from common.node import GetReply, Incoming, Node
 from services.uplink.outbox import Outbox
 
 #: Payloads up to this size stay in memory for delivery; larger ones are read back.
 KEEP_IN_MEMORY = 64 * 1024
-#: Liveliness tokens of zenoh-ext advanced publishers' caches under a key expression; the
-#: token's own key is the cache's queryable (zenoh-ext 1.x layout).
-CACHE_TOKENS = "/@adv/pub/**"
 
 
 class UplinkSettings(NodeSettings):
@@ -132,13 +125,9 @@ class Uplink:
                                           daemon=True) for i in range(settings.max_in_flight)]
         for t in (self._writer, *self._senders):
             t.start()
-        reports = keys.reports(settings.robot_id)
-        self._sub = zenoh.ext.declare_advanced_subscriber(
-            node.session, reports, self._on_sample,
-            recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True),
-            subscriber_detection=True)
-        if settings.history:  # after the subscription: a report is in a cache or arrives live
-            node.watch_liveliness(reports + CACHE_TOKENS, self._fetch_cache, history=True)
+        node.subscribe(keys.REPORT.bind(kind="*"), policy="all", raw=True,
+                       history="all" if settings.history else "lost",
+                       history_timeout_s=settings.history_timeout_s)(self._on_report)
         node.watch_liveliness(keys.center_alive("center"), self._on_center, history=True)
 
     def _item(self, seq: int, report_id: str, payload: bytes | None) -> _Item:
@@ -147,8 +136,7 @@ class Uplink:
                      Backoff(self.settings.backoff_initial_s, self.settings.backoff_max_s))
 
     def close(self) -> None:
-        """Stop taking reports and commit what was taken and what was acked."""
-        self._sub.undeclare()
+        """Stop the senders, and commit what was taken and what was acked."""
         with self._cond:
             self._stop.set()
             self._cond.notify_all()
@@ -162,39 +150,11 @@ class Uplink:
 
     # --- taking reports -------------------------------------------------------------
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:  # zenoh thread: copy and hand over
-        if sample.kind == zenoh.SampleKind.PUT:
-            self._take(sample.payload.to_bytes())
-
-    def _take(self, payload: bytes) -> None:
+    def _on_report(self, sample: Incoming) -> None:
+        """A report as published (live or from a cache): the writer validates and stores it."""
         with self._cond:
-            self._incoming.append(payload)
+            self._incoming.append(sample.payload)
             self._cond.notify_all()
-
-    def _fetch_cache(self, token: str, alive: bool) -> None:
-        """Take every report a caching publisher holds: it has just appeared, or we have.
-
-        Runs on the liveliness watch's thread, one publisher at a time. Replies carry the
-        reports' own keys, hence ``ReplyKeyExpr.ANY``.
-        """
-        if not alive or self._stop.is_set():
-            return
-        wanted = zenoh.KeyExpr(keys.reports(self.settings.robot_id))
-        n = 0
-        try:
-            replies = self.node.session.get(
-                token, consolidation=zenoh.ConsolidationMode.NONE,
-                accept_replies=zenoh.ReplyKeyExpr.ANY, timeout=self.settings.history_timeout_s)
-            for reply in replies:
-                sample = reply.ok
-                if (sample is not None and sample.kind == zenoh.SampleKind.PUT
-                        and wanted.intersects(sample.key_expr)):
-                    self._take(sample.payload.to_bytes())
-                    n += 1
-        except zenoh.ZError as exc:  # the publisher went away meanwhile: so did its cache
-            self.log.warning("cache_fetch_failed", publisher=token, error=str(exc))
-        self.node.count("cache_fetched", n)
-        self.log.info("cache_fetched", publisher=token, reports=n)
 
     def _write_loop(self) -> None:
         """The only writer of the outbox: new reports first, then delivery outcomes."""

@@ -27,6 +27,30 @@ class LidarSettings(NodeSettings, LidarParams):
     model_config = SettingsConfigDict(**NodeSettings.model_config, frozen=True)
 
 
+def serve(node: Node, settings: LidarSettings) -> None:
+    """Declare the service on ``node``: every 3D LiDAR of the robot in, clusters and grid out."""
+    robot = settings.robot_id
+    notes = logs.BurstLimiter()
+
+    @node.subscribe(keys.LIDAR3D_POINTS.bind(lidar="*"), policy="latest",
+                    publish=(node.publisher(keys.CLUSTERS), node.publisher(keys.GRID)))
+    def on_points(msg: PointCloud, key: str) -> tuple[Clusters, TraversabilityGrid]:
+        result = process(msg.points, settings)
+        for stage, ms in result.stage_ms.items():
+            node.timing(f"{stage}_ms", ms)
+        if result.n_used < result.n_roi:
+            node.count("scans_subsampled")
+        if result.note:
+            node.count("scans_without_result")
+            log_now, suppressed = notes.should_log()
+            if log_now:
+                node.log.warning("scan_without_result", key=key, reason=result.note,
+                                 points=result.n_input, suppressed=suppressed)
+        header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id,
+                        seq=msg.header.seq, robot_id=robot)
+        return to_messages(result, header, settings)
+
+
 def main(argv: list[str] | None = None) -> int:
     settings = LidarSettings.load(argv, service="lidar", prog="python -m services.lidar")
     # The numeric work is many tiny matrices: BLAS threads only spin and steal the core
@@ -35,28 +59,5 @@ def main(argv: list[str] | None = None) -> int:
     # Each scan's temporaries would otherwise be faulted in afresh (common/allocator.py).
     keep_freed_memory()
     with Node("lidar", settings) as node:
-        robot = settings.robot_id
-        clusters_pub = node.publisher(keys.clusters(robot), Clusters, qos="sensor")
-        grid_pub = node.publisher(keys.grid(robot), TraversabilityGrid, qos="sensor")
-        notes = logs.BurstLimiter()
-
-        @node.subscribe(keys.lidar3d_points(robot, "*"), policy="latest")
-        def on_points(msg: PointCloud, key: str) -> None:
-            result = process(msg.points, settings)
-            for stage, ms in result.stage_ms.items():
-                node.timing(f"{stage}_ms", ms)
-            if result.n_used < result.n_roi:
-                node.count("scans_subsampled")
-            if result.note:
-                node.count("scans_without_result")
-                log_now, suppressed = notes.should_log()
-                if log_now:
-                    node.log.warning("scan_without_result", key=key, reason=result.note,
-                                     points=result.n_input, suppressed=suppressed)
-            header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id,
-                            seq=msg.header.seq, robot_id=robot)
-            clusters, grid = to_messages(result, header, settings)
-            clusters_pub.put(clusters)
-            grid_pub.put(grid)
-
+        serve(node, settings)
         return node.run()

@@ -14,6 +14,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -30,9 +31,10 @@ from common.messages import (
     FloorAssessment,
     Header,
     ImageQuality,
+    Message,
     PointCloud,
 )
-from common.node import Node
+from common.node import Node, Publisher
 from services.vision.detector import Detector, DetectorConfig
 from services.vision.floor import FloorConfig, FloorPlane, FloorResult, assess_floor, lidar_floor_mask
 from services.vision.frames import MAX_PIXELS, ImageError, decode_image
@@ -190,6 +192,58 @@ def detector_config(settings: VisionSettings) -> DetectorConfig:
     )
 
 
+def serve(node: Node, settings: VisionSettings, vision: Vision) -> None:
+    """Declare the service on ``node``: camera frames (and LiDAR floor inputs) in,
+    detections, floor and the optional overlay out; the calibration asked for meanwhile."""
+    outputs: list[Publisher[Any]] = [node.publisher(keys.DETECTIONS), node.publisher(keys.FLOOR)]
+    if settings.debug_overlay:
+        outputs.append(node.publisher(keys.VISION_DEBUG))
+    bad = logs.BurstLimiter()
+    seq = 0
+
+    def on_calibration(calibration: Calibration) -> None:
+        vision.calibration = calibration
+
+    node.calibration(settings.calib_retry_s, on_update=on_calibration)
+
+    @node.subscribe(keys.CAMERA_IMAGE.bind(cam=settings.camera), policy="latest", publish=outputs)
+    def on_image(msg: CompressedImage, key: str) -> list[Message | None] | None:
+        nonlocal seq
+        t0 = time.perf_counter()
+        try:
+            result = vision.process(msg, seq)
+        except ImageError as exc:
+            node.count("bad_images")
+            ok, suppressed = bad.should_log()
+            if ok:
+                node.log.warning("bad_image", key=key, reason=str(exc), suppressed=suppressed)
+            return None
+        seq += 1
+        dets, frame = result.detections, result.frame
+        out: list[Message | None] = [dets, result.floor]
+        if settings.debug_overlay:
+            ok_enc, jpeg = cv2.imencode(".jpg", overlay(frame, dets, result.floor_details),
+                                        [cv2.IMWRITE_JPEG_QUALITY, 80])
+            if ok_enc:
+                out.append(CompressedImage(
+                    header=dets.header, width=frame.shape[1], height=frame.shape[0],
+                    data=jpeg.tobytes()))
+        node.timing("inference_ms", result.inference_ms)
+        node.timing("frame_ms", (time.perf_counter() - t0) * 1e3)
+        if dets.quality.degraded:
+            node.count(f"degraded_{dets.quality.reason}")
+        return out
+
+    if settings.floor and settings.lidar_floor:
+        @node.subscribe(keys.CLUSTERS, policy="latest")
+        def on_clusters(msg: Clusters) -> None:
+            vision.set_ground(msg)
+
+        @node.subscribe(keys.LIDAR3D_POINTS.bind(lidar="*"), policy="latest")
+        def on_points(msg: PointCloud) -> None:
+            vision.set_points(msg)
+
+
 def main(argv: list[str] | None = None) -> int:
     settings = VisionSettings.load(argv, service="vision")
     try:
@@ -198,62 +252,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     vision = Vision(settings, detector)
-    robot = settings.robot_id
     with Node("vision", settings) as node:
-        det_pub = node.publisher(keys.detections(robot), Detections, qos="sensor")
-        floor_pub = node.publisher(keys.floor(robot), FloorAssessment, qos="sensor")
-        debug_pub = (node.publisher(keys.vision_debug(robot), CompressedImage, qos="sensor")
-                     if settings.debug_overlay else None)
-        bad = logs.BurstLimiter()
-        seq = 0
-
-        def fetch_calibration() -> None:
-            while vision.calibration is None and not node.stopped:
-                for reply in node.get(keys.calib(robot), expect=Calibration, timeout=2.0):
-                    if isinstance(reply.value, Calibration):
-                        vision.calibration = reply.value
-                        node.log.info("calibration", source=reply.value.source or reply.key)
-                        return
-                node.wait(settings.calib_retry_s)
-
-        threading.Thread(target=fetch_calibration, name="calib", daemon=True).start()
-
-        @node.subscribe(keys.camera_image(robot, settings.camera), policy="latest")
-        def on_image(msg: CompressedImage, key: str) -> None:
-            nonlocal seq
-            t0 = time.perf_counter()
-            try:
-                result = vision.process(msg, seq)
-            except ImageError as exc:
-                node.count("bad_images")
-                ok, suppressed = bad.should_log()
-                if ok:
-                    node.log.warning("bad_image", key=key, reason=str(exc), suppressed=suppressed)
-                return
-            seq += 1
-            dets, frame = result.detections, result.frame
-            det_pub.put(dets)
-            if result.floor is not None:
-                floor_pub.put(result.floor)
-            if debug_pub is not None:
-                ok_enc, jpeg = cv2.imencode(".jpg", overlay(frame, dets, result.floor_details),
-                                            [cv2.IMWRITE_JPEG_QUALITY, 80])
-                if ok_enc:
-                    debug_pub.put(CompressedImage(
-                        header=dets.header, width=frame.shape[1], height=frame.shape[0],
-                        data=jpeg.tobytes()))
-            node.timing("inference_ms", result.inference_ms)
-            node.timing("frame_ms", (time.perf_counter() - t0) * 1e3)
-            if dets.quality.degraded:
-                node.count(f"degraded_{dets.quality.reason}")
-
-        if settings.floor and settings.lidar_floor:
-            @node.subscribe(keys.clusters(robot), policy="latest")
-            def on_clusters(msg: Clusters) -> None:
-                vision.set_ground(msg)
-
-            @node.subscribe(keys.lidar3d_points(robot, "*"), policy="latest")
-            def on_points(msg: PointCloud) -> None:
-                vision.set_points(msg)
-
+        serve(node, settings, vision)
         return node.run()

@@ -4,6 +4,13 @@ One YAML/JSON/TOML file can configure every service: top-level keys are the comm
 settings (robot id, endpoints, ...), and ``services: {<name>: {...}}`` holds each
 service's own. Each subclass of :class:`NodeSettings` gains command-line flags for its
 fields automatically (``--robot-id r2``, ``--eps 0.5``, ``--no-tiling``).
+
+A service holds its algorithm's parameters as one nested model field
+(``params: LidarParams``). Each field inside such a group keeps its short name, so it is set
+as if it were the service's own: ``--eps 0.5``, ``SARBOT_EPS=0.5``,
+``services: {lidar: {eps: 0.5}}``; the nested spellings ``SARBOT_PARAMS__EPS=0.5`` and
+``services: {lidar: {params: {eps: 0.5}}}`` work as well. Short names are therefore unique
+across a settings class and its groups: a clash is refused when the class is defined.
 """
 
 from __future__ import annotations
@@ -15,20 +22,22 @@ import tomllib
 import types
 import typing
 from pathlib import Path
-from typing import Annotated, Any, Literal, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 import yaml
 import zenoh
-from pydantic import Field, ValidationError, field_validator
+from pydantic import BaseModel, Field, ValidationError, field_validator
 from pydantic.fields import FieldInfo
 from pydantic_settings import (
     BaseSettings,
+    EnvSettingsSource,
     NoDecode,
     PydanticBaseSettingsSource,
     SettingsConfigDict,
 )
 
 from common.keys import InvalidKey, check_id
+from common.messages import DEFAULT_ROBOT_ID
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 _FILE_DATA: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar(
@@ -36,6 +45,9 @@ _FILE_DATA: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextV
 )
 #: Top-level sections of a shared config file that are not NodeSettings fields.
 SECTIONS = ("services", "up")
+#: Joins the levels of a grouped field's nested environment name (``SARBOT_PARAMS__EPS``).
+ENV_NESTED = "__"
+_UNSET = object()
 
 
 class ConfigError(ValueError):
@@ -49,6 +61,71 @@ def _split_list(v: Any) -> Any:
             return json.loads(v)
         return [p.strip() for p in v.split(",") if p.strip()]
     return v
+
+
+def _group(field: FieldInfo) -> type[BaseModel] | None:
+    """The model a field nests (its fields are settings in their own right), else None."""
+    ann = field.annotation
+    return ann if isinstance(ann, type) and issubclass(ann, BaseModel) else None
+
+
+def _inside(model: type[BaseModel], at: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """The path of every field inside a group, at any depth."""
+    out: list[tuple[str, ...]] = []
+    for name, field in model.model_fields.items():
+        out.append((*at, name))
+        inner = _group(field)
+        if inner is not None:
+            out.extend(_inside(inner, (*at, name)))
+    return out
+
+
+def _put(data: dict[str, Any], path: tuple[str, ...], value: Any, source: str) -> None:
+    """Set ``data[path[0]][path[1]]... = value`` (copying the mappings on the way, so the
+    caller's stay as they were); a value already there was given twice."""
+    node = data
+    for part in path[:-1]:
+        child = node.get(part, {})
+        if not isinstance(child, dict):
+            break
+        node[part] = dict(child)
+        node = node[part]
+    else:
+        if path[-1] not in node:
+            node[path[-1]] = value
+            return
+    raise ConfigError(f"{source}: {'.'.join(path)} is given twice (by its short and its full name)")
+
+
+def _nest(cls: type[NodeSettings], data: dict[str, Any], source: str) -> dict[str, Any]:
+    """``data`` with each grouped field's short name moved to its path (``eps`` → ``params.eps``)."""
+    out = {k: v for k, v in data.items() if k not in cls.grouped}
+    for name, path in cls.grouped.items():
+        if name in data:
+            _put(out, path, data[name], source)
+    return out
+
+
+class _EnvSource(EnvSettingsSource):
+    """``SARBOT_*``: the class's own fields as pydantic-settings reads them, and each grouped
+    field by its short name (``SARBOT_EPS``) or its path (``SARBOT_PARAMS__EPS``)."""
+
+    def __call__(self) -> dict[str, Any]:
+        data = super().__call__()
+        settings: type[NodeSettings] = self.settings_cls  # type: ignore[assignment]
+        for name, path in settings.grouped.items():
+            field = settings.field_at(path)
+            for spelling, at in ((ENV_NESTED.join(path), path), (name, (name,))):
+                var = self._apply_case_sensitive(self.env_prefix + spelling)
+                raw = self.env_vars.get(var)
+                if raw is None:
+                    continue
+                try:
+                    value = self.prepare_field_value(path[-1], field, raw, False)
+                except ValueError as exc:
+                    raise ConfigError(f"{var.upper()}: cannot decode {raw!r}: {exc}") from None
+                _put(data, at, value, "environment")
+        return _nest(settings, data, "environment")
 
 
 class _FileSource(PydanticBaseSettingsSource):
@@ -88,7 +165,7 @@ class NodeSettings(BaseSettings):
         env_prefix="SARBOT_", extra="forbid", validate_default=True, case_sensitive=False
     )
 
-    robot_id: str = Field(default="r1", description="this robot's id (one key chunk)")
+    robot_id: str = Field(default=DEFAULT_ROBOT_ID, description="this robot's id (one key chunk)")
     mode: Literal["client", "peer", "router"] = Field(
         default="client", description="zenoh mode; services are clients of their machine's router"
     )
@@ -102,7 +179,36 @@ class NodeSettings(BaseSettings):
     log_level: str = Field(default="INFO", description="DEBUG, INFO, WARNING, ERROR")
     log_format: Literal["text", "json"] = Field(default="text", description="log line format")
 
+    #: Short name → path of every field inside a nested model (``eps`` → ``params.eps``).
+    grouped: ClassVar[dict[str, tuple[str, ...]]] = {}
+
     _split = field_validator("connect", "listen", mode="before")(_split_list)
+
+    @classmethod
+    def __pydantic_init_subclass__(cls, **kwargs: Any) -> None:
+        """Index the grouped fields; refuse a short name that two fields would share."""
+        super().__pydantic_init_subclass__(**kwargs)
+        owner: dict[str, tuple[str, ...]] = {name: (name,) for name in cls.model_fields}
+        grouped: dict[str, tuple[str, ...]] = {}
+        for name, field in cls.model_fields.items():
+            inner = _group(field)
+            for path in _inside(inner, (name,)) if inner is not None else []:
+                short = path[-1]
+                if short in owner:
+                    raise TypeError(f"{cls.__name__}: setting {short!r} would mean both "
+                                    f"{'.'.join(owner[short])} and {'.'.join(path)}")
+                owner[short] = grouped[short] = path
+        cls.grouped = grouped
+
+    @classmethod
+    def field_at(cls, path: tuple[str, ...]) -> FieldInfo:
+        """The field a path names (``("params", "eps")``)."""
+        model: type[BaseModel] = cls
+        for part in path[:-1]:
+            inner = _group(model.model_fields[part])
+            assert inner is not None, path
+            model = inner
+        return model.model_fields[path[-1]]
 
     @field_validator("robot_id")
     @classmethod
@@ -121,13 +227,13 @@ class NodeSettings(BaseSettings):
         dotenv_settings: PydanticBaseSettingsSource,
         file_secret_settings: PydanticBaseSettingsSource,
     ) -> tuple[PydanticBaseSettingsSource, ...]:
-        return (init_settings, env_settings, _FileSource(settings_cls))
+        return (init_settings, _EnvSource(settings_cls), _FileSource(settings_cls))
 
     # --- loading ---------------------------------------------------------------------
 
     @classmethod
     def parser(cls, prog: str | None = None, description: str | None = None) -> argparse.ArgumentParser:
-        """An argparse parser with ``--config`` and one flag per field."""
+        """An argparse parser with ``--config`` and one flag per field (grouped ones included)."""
         p = argparse.ArgumentParser(prog=prog, description=description or cls.__doc__)
         cls.add_arguments(p)
         return p
@@ -135,7 +241,10 @@ class NodeSettings(BaseSettings):
     @classmethod
     def add_arguments(cls, p: argparse.ArgumentParser) -> None:
         p.add_argument("--config", type=Path, help="YAML/JSON/TOML settings file")
-        for name, field in cls.model_fields.items():
+        for path in [(name,) for name in cls.model_fields] + list(cls.grouped.values()):
+            name, field = path[-1], cls.field_at(path)
+            if _group(field) is not None:
+                continue  # its fields have flags of their own
             flag = "--" + name.replace("_", "-")
             help_ = field.description or ""
             ann = field.annotation
@@ -150,7 +259,7 @@ class NodeSettings(BaseSettings):
 
     @classmethod
     def from_args(cls, args: argparse.Namespace, service: str | None = None) -> Self:
-        cli = {k: v for k, v in vars(args).items() if k in cls.model_fields}
+        cli = {k: v for k, v in vars(args).items() if k in cls.model_fields or k in cls.grouped}
         for k, v in cli.items():
             if isinstance(v, list):
                 cli[k] = [p for item in v for p in _split_list(item)]
@@ -172,7 +281,10 @@ class NodeSettings(BaseSettings):
         cls, overrides: dict[str, Any] | None = None, config: Path | None = None,
         service: str | None = None,
     ) -> Self:
-        """Settings from defaults, ``config`` file, the environment and ``overrides``."""
+        """Settings from defaults, ``config`` file, the environment and ``overrides``.
+
+        Grouped fields may be given by short name or nested, in ``overrides`` as in the file.
+        """
         data: dict[str, Any] = {}
         if config is not None:
             raw = read_config_file(Path(config))
@@ -186,12 +298,16 @@ class NodeSettings(BaseSettings):
                 section = (raw.get("services") or {}).get(service or "", {}) or {}
             if not isinstance(section, dict):
                 raise ConfigError(f"{config}: services.{service} must be a mapping")
-            data.update(section)
+            where = f"{config}: {service}" if service in SECTIONS else f"{config}: services.{service}"
+            data.update(_nest(cls, section, where))
+        given = _nest(cls, overrides or {}, "flags")
         token = _FILE_DATA.set(data)
         try:
-            return cls(**(overrides or {}))
+            return cls(**given)
         except ValidationError as exc:
-            raise ConfigError(_explain(exc, config)) from None
+            layers = [("flags", given), ("environment", _EnvSource(cls)()),
+                      (str(config or "no file"), data)]
+            raise ConfigError(_explain(exc, layers)) from None
         finally:
             _FILE_DATA.reset(token)
 
@@ -231,10 +347,31 @@ def _is_list(ann: Any) -> bool:
     )
 
 
-def _explain(exc: ValidationError, config: Path | None) -> str:
+def _sources(loc: tuple[Any, ...], layers: list[tuple[str, dict[str, Any]]]) -> list[str]:
+    """Where the value at ``loc`` came from: the winning source of a leaf, every source
+    that set part of a group (a model-level error), or the defaults."""
+    found = []
+    for label, data in layers:  # highest precedence first
+        node: Any = data
+        for part in loc:
+            if not isinstance(node, dict):
+                break  # a list or a value: this source set it
+            if part not in node:
+                node = _UNSET
+                break
+            node = node[part]
+        if node is _UNSET or node == {}:
+            continue
+        found.append(label)
+        if not isinstance(node, dict):
+            break
+    return found or ["defaults"]
+
+
+def _explain(exc: ValidationError, layers: list[tuple[str, dict[str, Any]]]) -> str:
+    """One line per error: the field, what is wrong, and the source(s) that set it."""
     parts = []
     for err in exc.errors(include_url=False):
         loc = ".".join(str(p) for p in err["loc"])
-        parts.append(f"{loc}: {err['msg']}")
-    where = f" (from defaults, {config or 'no file'}, SARBOT_* or flags)"
-    return "invalid settings" + where + ": " + "; ".join(parts)
+        parts.append(f"{loc}: {err['msg']} (from {', '.join(_sources(err['loc'], layers))})")
+    return "invalid settings: " + "; ".join(parts)

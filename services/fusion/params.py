@@ -8,8 +8,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 class FusionParams(BaseModel):
     """Algorithm parameters (SI units; angles in radians unless the name says ``_deg``).
 
-    The service's settings inherit these fields, so each one is also a setting
-    (``--sync-slop 0.03``, ``SARBOT_OPEN_THRESHOLD=0.5``, a config file section).
+    The service's settings hold them as ``params``, and each field is also a setting by its
+    own name (``--sync-slop 0.03``, ``SARBOT_OPEN_THRESHOLD=0.5``, a config file section).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)

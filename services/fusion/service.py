@@ -38,16 +38,14 @@ from services.fusion.sync import FrameSync, Pair
 REPORT_HISTORY = 1000
 
 
-class FusionSettings(NodeSettings, FusionParams):  # type: ignore[misc]  # both configs merge
+class FusionSettings(NodeSettings):
     """Settings of the fusion service (``services.fusion`` section of a config file)."""
 
     camera: str = Field(default="*", description="camera name to subscribe to ('*': all)")
     lidar2d: str = Field(default="*", description="2D LiDAR name to subscribe to ('*': all)")
     calib_retry_s: float = Field(default=2.0, gt=0, description="ask for the calibration again after")
     tick_s: float = Field(default=0.02, gt=0, le=1, description="how often waiting scans are checked")
-
-    def params(self) -> FusionParams:
-        return FusionParams(**{k: getattr(self, k) for k in FusionParams.model_fields})
+    params: FusionParams = Field(default_factory=FusionParams, description="the fusion's parameters")
 
 
 def wait_for_calibration(node: Node, robot: str, retry_s: float) -> Calibration | None:
@@ -112,7 +110,7 @@ class Outputs:
 
 def main(argv: list[str] | None = None) -> int:
     settings = FusionSettings.load(argv, service="fusion")
-    params = settings.params()
+    params = settings.params
     robot = settings.robot_id
     with Node("fusion", settings) as node:
         calib = wait_for_calibration(node, robot, settings.calib_retry_s)

@@ -9,7 +9,8 @@ class LidarParams(BaseModel):
     """Algorithm parameters (SI units, degrees only where the name says ``_deg``).
 
     Defaults suit a 3D LiDAR mounted level on the robot, x forward, z up (KITTI's velodyne
-    frame). The service's settings inherit these fields, so each one is also a setting.
+    frame). The service's settings hold them as ``params``, and each field is also a setting
+    by its own name (``--eps 0.5``, ``SARBOT_EPS=0.5``, ``services: {lidar: {eps: 0.5}}``).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)

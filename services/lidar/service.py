@@ -8,7 +8,7 @@ scan's header. Per-stage timings go into the service stats as ``<stage>_ms``.
 
 from __future__ import annotations
 
-from pydantic_settings import SettingsConfigDict
+from pydantic import Field
 from threadpoolctl import threadpool_limits
 
 from common import keys
@@ -21,10 +21,10 @@ from services.lidar.params import LidarParams
 from services.lidar.pipeline import process, to_messages
 
 
-class LidarSettings(NodeSettings, LidarParams):
+class LidarSettings(NodeSettings):
     """Clusters, planes, hazards and a traversability grid from 3D LiDAR scans."""
 
-    model_config = SettingsConfigDict(**NodeSettings.model_config, frozen=True)
+    params: LidarParams = Field(default_factory=LidarParams, description="the pipeline's parameters")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
 
         @node.subscribe(keys.lidar3d_points(robot, "*"), policy="latest")
         def on_points(msg: PointCloud, key: str) -> None:
-            result = process(msg.points, settings)
+            result = process(msg.points, settings.params)
             for stage, ms in result.stage_ms.items():
                 node.timing(f"{stage}_ms", ms)
             if result.n_used < result.n_roi:
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
                                      points=result.n_input, suppressed=suppressed)
             header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id,
                             seq=msg.header.seq, robot_id=robot)
-            clusters, grid = to_messages(result, header, settings)
+            clusters, grid = to_messages(result, header, settings.params)
             clusters_pub.put(clusters)
             grid_pub.put(grid)
 

@@ -25,6 +25,7 @@ import zenoh
 
 from common import keys
 from common.config import NodeSettings
+from common.messages import DEFAULT_ROBOT_ID
 from common.net import free_port
 from common.node import get, open_session
 from services.launcher.cli import UpSettings, endpoint, plan
@@ -108,7 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scene", default=DEFAULT_SCENE, help="synthetic site scene (YAML)")
     p.add_argument("--variant", choices=["day", "night", "smoke"], help="override the scene's variant")
     p.add_argument("--speed", type=float, default=1.0, help="replay speed (1 = real time)")
-    p.add_argument("--robot-id", default="r1")
+    p.add_argument("--robot-id", default=DEFAULT_ROBOT_ID)
     p.add_argument("--state-dir", type=Path, help="keep databases and logs here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=110.0, help="give up after S seconds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")

@@ -39,16 +39,14 @@ from services.fusion.sync import FrameSync, Pair
 REPORT_HISTORY = 1000
 
 
-class FusionSettings(NodeSettings, FusionParams):  # type: ignore[misc]  # both configs merge
+class FusionSettings(NodeSettings):
     """Settings of the fusion service (``services.fusion`` section of a config file)."""
 
     camera: str = Field(default="*", description="camera name to subscribe to ('*': all)")
     lidar2d: str = Field(default="*", description="2D LiDAR name to subscribe to ('*': all)")
     calib_retry_s: float = Field(default=2.0, gt=0, description="ask for the calibration again after")
     tick_s: float = Field(default=0.02, gt=0, le=1, description="how often waiting scans are checked")
-
-    def params(self) -> FusionParams:
-        return FusionParams(**{k: getattr(self, k) for k in FusionParams.model_fields})
+    params: FusionParams = Field(default_factory=FusionParams, description="the fusion's parameters")
 
 
 class Outputs:
@@ -88,7 +86,7 @@ def serve(node: Node, settings: FusionSettings) -> bool:
     Every handler and the ticker run one at a time (they share the fusion's state); the
     fusion's own counters are reported with the node's.
     """
-    params = settings.params()
+    params = settings.params
     robot = settings.robot_id
     fusion = Fusion(robot, params)
     node.metrics.include(fusion.counters)

@@ -8,7 +8,7 @@ scan's header. Per-stage timings go into the service stats as ``<stage>_ms``.
 
 from __future__ import annotations
 
-from pydantic_settings import SettingsConfigDict
+from pydantic import Field
 from threadpoolctl import threadpool_limits
 
 from common import keys
@@ -21,10 +21,10 @@ from services.lidar.params import LidarParams
 from services.lidar.pipeline import process, to_messages
 
 
-class LidarSettings(NodeSettings, LidarParams):
+class LidarSettings(NodeSettings):
     """Clusters, planes, hazards and a traversability grid from 3D LiDAR scans."""
 
-    model_config = SettingsConfigDict(**NodeSettings.model_config, frozen=True)
+    params: LidarParams = Field(default_factory=LidarParams, description="the pipeline's parameters")
 
 
 def serve(node: Node, settings: LidarSettings) -> None:
@@ -35,7 +35,7 @@ def serve(node: Node, settings: LidarSettings) -> None:
     @node.subscribe(keys.LIDAR3D_POINTS.bind(lidar="*"), policy="latest",
                     publish=(node.publisher(keys.CLUSTERS), node.publisher(keys.GRID)))
     def on_points(msg: PointCloud, key: str) -> tuple[Clusters, TraversabilityGrid]:
-        result = process(msg.points, settings)
+        result = process(msg.points, settings.params)
         for stage, ms in result.stage_ms.items():
             node.timing(f"{stage}_ms", ms)
         if result.n_used < result.n_roi:
@@ -48,7 +48,7 @@ def serve(node: Node, settings: LidarSettings) -> None:
                                  points=result.n_input, suppressed=suppressed)
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id,
                         seq=msg.header.seq, robot_id=robot)
-        return to_messages(result, header, settings)
+        return to_messages(result, header, settings.params)
 
 
 def main(argv: list[str] | None = None) -> int:

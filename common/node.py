@@ -19,8 +19,9 @@ zenoh pitfall (``ZENOH-NOTES.md``):
   router restart (zenoh reconnects; the retry period is tuned in :mod:`common.config`).
 
 Services declare their inputs and outputs as typed topics (:class:`common.keys.Topic`):
-``node.publisher(keys.CLUSTERS)``, ``@node.subscribe(keys.LIDAR3D_POINTS, lidar="*",
-publish=(clusters, grid))``, and a handler returns what it publishes. Timers
+``node.publisher(keys.CLUSTERS)``, ``@node.subscribe(keys.LIDAR3D_POINTS.bind(lidar="*"),
+publish=(clusters, grid))``, and a handler returns what it publishes (string keys remain
+for tools that handle arbitrary key expressions: echo, record, replay). Timers
 (:meth:`Node.timer`), batched queryables whose replies come after the batch's work
 (:meth:`Node.batch_queryable`), the history-keeping subscription (``history="all"``),
 the robot's calibration (:meth:`Node.calibration`) and a one-at-a-time executor

@@ -12,7 +12,7 @@ from services.fusion.params import FusionParams
 from services.fusion.shapes import box_likeness, classify, classify_all, profiles, top_flatness
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
-from services.lidar.synthetic import Scene, scan
+from tests.lidar_scenes import Scene, scan
 from tests.test_fusion_support import BACK_LYING, LOCKER, SIDE_LYING, Part, cluster, lying
 
 BOX = (0.45, 0.45, 0.44, 0.45, 0.43, 0.44, 0.45, 0.44)  # a knocked-over locker cut by one ring

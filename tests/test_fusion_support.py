@@ -15,7 +15,7 @@ from common.messages import (
     ImageQuality,
     LaserScan,
 )
-from services.lidar.synthetic import Box
+from tests.lidar_scenes import Box
 
 W, H, F = 640, 480, 400.0
 #: Optical camera axes from base (x forward, y left, z up): x right, y down, z forward.
@@ -65,7 +65,7 @@ LOCKER: list[Part] = [(1.8, 0.5, 0.45)]  # knocked over
 
 
 def lying(x0: float, parts: list[Part], y: float = 1.0, floor: float = -0.5) -> list[Box]:
-    """Boxes (for :mod:`services.lidar.synthetic`) on the floor one after another along x
+    """Boxes (for :mod:`tests.lidar_scenes`) on the floor one after another along x
     from ``x0``, centred on ``y``: an object lying there, seen obliquely from the origin."""
     out = []
     for length, top, depth in parts:

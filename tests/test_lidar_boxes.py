@@ -11,7 +11,7 @@ from common.messages import Cluster
 from services.lidar.boxes import PROFILE_SLICES, complete_rects, height_profiles
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 from tests.test_fusion_support import LOCKER, SIDE_LYING, Part, lying
 
 P = LidarParams(roi_x_min=-40.0)

@@ -7,7 +7,7 @@ import numpy as np
 from services.lidar.cloud import airborne_returns
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 
 
 def _smoky(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ from services.lidar.evaluate import MAX_GROUND_ANGLE_DEG, MAX_GROUND_HEIGHT_M, c
 from services.lidar.ground import envelope
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 
 
 def _pitch(points: np.ndarray, deg: float) -> np.ndarray:

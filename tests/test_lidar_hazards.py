@@ -9,7 +9,7 @@ import pytest
 from common.datasets.kitti import iter_object_frames
 from common.messages import Hazard
 from services.lidar.pipeline import LidarResult, process
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 
 
 def _run(scene: Scene) -> LidarResult:

@@ -12,7 +12,7 @@ from common.codec import decode, encode
 from common.messages import Clusters, Header, TraversabilityGrid
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import LidarResult, process, to_messages
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 
 SCENE = Scene(floor_z=-0.5, boxes=[Box((6.0, -1.0, -0.5), (7.0, 0.0, 0.8)),
                                    Box((9.0, 2.0, -0.5), (13.0, 3.8, 1.0))])

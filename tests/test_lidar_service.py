@@ -22,8 +22,8 @@ from common.messages import (
     TraversabilityGrid,
 )
 from common.node import get, open_session
-from services.lidar.synthetic import Box, Scene, scan
 from tests.conftest import Proc, endpoint, python, wait_for
+from tests.lidar_scenes import Box, Scene, scan
 
 pytestmark = pytest.mark.slow
 

@@ -11,7 +11,7 @@ from common.messages import TraversabilityGrid as TG
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
 from services.lidar.slope import GridSpec, _smallest_eigen, point_normals, slope_deg
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 
 
 def test_slope_formula_of_paper_004() -> None:

@@ -9,7 +9,7 @@ import numpy as np
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
 from services.lidar.structure import fit_walls, near_walls
-from services.lidar.synthetic import Box, Scene, scan
+from tests.lidar_scenes import Box, Scene, scan
 
 # a 2.4 m corridor, floor 0.5 m below the sensor, walls 2.5 m high
 WALLS = [Box((0.0, 1.2, -0.5), (20.0, 1.35, 2.0)), Box((0.0, -1.35, -0.5), (20.0, -1.2, 2.0))]

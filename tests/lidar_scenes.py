@@ -1,4 +1,4 @@
-"""Ray-cast scans of simple indoor scenes, for tests and benchmarks of the LiDAR stage.
+"""Ray-cast scans of simple indoor scenes, for the tests of the LiDAR stage and of fusion.
 
 A spinning LiDAR at the origin (``rings`` beams between ``fov_deg``, ``azimuths`` columns
 over 360°) sees a floor with rectangular holes (and a lower floor beneath them), an

@@ -1,4 +1,4 @@
-"""Rendering speed of the synthetic site: ``python -m services.sim.bench`` prints one JSON.
+"""Rendering speed of the synthetic site: ``python bench/sim.py`` prints one JSON.
 
 Frames/s of whole frames (camera JPEG + 3D LiDAR + 2D LiDAR + odometry + per-frame truth)
 along the default path, for each variant, against the baseline measured in the same run:
@@ -10,13 +10,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from services.sim.render import Simulator
-from services.sim.scene import VARIANTS, load_scene
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from services.sim.render import Simulator  # noqa: E402
+from services.sim.scene import VARIANTS, load_scene  # noqa: E402
 
 
 def _measure(sim: Simulator, frames: list[int], cull: bool) -> dict[str, Any]:
@@ -63,7 +67,7 @@ def benchmark(scene_name: str = "default", frames: int = 40, baseline_frames: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m services.sim.bench", description=__doc__)
+    p = argparse.ArgumentParser(prog="python bench/sim.py", description=__doc__)
     p.add_argument("--scene", default="default")
     p.add_argument("--frames", type=int, default=40)
     args = p.parse_args(argv)

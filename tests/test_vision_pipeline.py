@@ -14,7 +14,9 @@ from common.messages import Clusters, CompressedImage, Header, Plane, PointCloud
 from services.vision import models
 from services.vision.detector import Detector
 from services.vision.frames import ImageError
-from services.vision.service import Vision, VisionSettings, detector_config, overlay
+from services.vision.overlay import overlay
+from services.vision.pipeline import Vision
+from services.vision.service import VisionSettings, detector_config
 
 CI = os.environ.get("CI", "").lower() == "true"
 

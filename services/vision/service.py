@@ -12,11 +12,9 @@ from __future__ import annotations
 import sys
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-import numpy as np
 from pydantic import Field
 
 from common import keys
@@ -28,16 +26,14 @@ from common.messages import (
     CompressedImage,
     Detections,
     FloorAssessment,
-    Header,
-    ImageQuality,
     PointCloud,
 )
 from common.node import Node
 from services.vision.detector import Detector, DetectorConfig
-from services.vision.floor import FloorConfig, FloorPlane, FloorResult, assess_floor, lidar_floor_mask
-from services.vision.frames import MAX_PIXELS, ImageError, decode_image
+from services.vision.frames import MAX_PIXELS, ImageError
 from services.vision.models import ModelError, model_path
-from services.vision.quality import QualityThresholds, assess
+from services.vision.overlay import overlay
+from services.vision.pipeline import Vision
 
 
 class VisionSettings(NodeSettings):
@@ -60,124 +56,6 @@ class VisionSettings(NodeSettings):
     debug_overlay: bool = Field(default=False, description="publish an annotated overlay JPEG")
     max_pixels: int = Field(default=MAX_PIXELS, ge=1024, description="larger frames are shrunk")
     calib_retry_s: float = Field(default=5.0, gt=0, description="ask for the calibration again")
-
-
-@dataclass
-class FrameResult:
-    """What one camera frame gave: the messages to publish and what the overlay draws."""
-
-    detections: Detections
-    floor: FloorAssessment | None
-    frame: np.ndarray
-    floor_details: FloorResult | None
-    inference_ms: float
-
-
-@dataclass
-class LidarFloor:
-    """The newest LiDAR inputs for the floor: a scan and the ground plane (LiDAR frame)."""
-
-    points: np.ndarray | None = None
-    points_stamp: float = 0.0
-    ground: tuple[tuple[float, float, float], float] | None = None
-
-
-class Vision:
-    """Everything per frame, independent of zenoh (the service wires it to the node)."""
-
-    def __init__(self, settings: VisionSettings, detector: Detector) -> None:
-        self.settings = settings
-        self.detector = detector
-        self.floor_config = FloorConfig()
-        self.quality_thresholds = QualityThresholds()
-        self.calibration: Calibration | None = None
-        self.lidar = LidarFloor()
-        self._lock = threading.Lock()
-
-    def set_ground(self, clusters: Clusters) -> None:
-        """Keep the lidar service's ground plane, expressed in the LiDAR frame."""
-        if clusters.ground is None:
-            return
-        n = np.asarray(clusters.ground.normal, dtype=np.float64)
-        d = clusters.ground.d
-        if clusters.header.frame_id == "base" and self.calibration is not None:
-            t = self.calibration.T_base_lidar3d  # p_base = T p_lidar
-            n, d = t[:3, :3].T @ n, d + float(n @ t[:3, 3])
-        with self._lock:
-            self.lidar.ground = ((float(n[0]), float(n[1]), float(n[2])), float(d))
-
-    def set_points(self, cloud: PointCloud) -> None:
-        with self._lock:
-            self.lidar.points = cloud.points
-            self.lidar.points_stamp = cloud.header.stamp
-
-    def _plane(self) -> FloorPlane | None:
-        calib = self.calibration
-        if calib is not None and self.lidar.ground is not None:
-            return FloorPlane.from_lidar(*self.lidar.ground, calib)
-        if calib is not None and self.settings.camera_height_m is not None:
-            return FloorPlane.make((0.0, -1.0, 0.0), self.settings.camera_height_m, calib.K)
-        return None
-
-    def _lidar_mask(self, stamp: float, size: tuple[int, int]) -> np.ndarray | None:
-        calib = self.calibration
-        with self._lock:
-            points, ground, t = self.lidar.points, self.lidar.ground, self.lidar.points_stamp
-        if (not self.settings.lidar_floor or calib is None or points is None or ground is None
-                or abs(t - stamp) > self.settings.lidar_max_age_s):
-            return None
-        if (calib.image_width, calib.image_height) != size:
-            return None  # the calibration belongs to another resolution
-        return lidar_floor_mask(points, calib, ground, size, self.floor_config)
-
-    def process(self, msg: CompressedImage, seq: int) -> FrameResult:
-        """One frame → detections and floor; :class:`ImageError` if the payload is no image."""
-        frame = decode_image(msg.data, self.settings.max_pixels)
-        h, w = frame.shape[:2]
-        header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id, seq=seq,
-                        robot_id=msg.header.robot_id)
-        quality = assess(frame, self.quality_thresholds)
-        t0 = time.perf_counter()
-        detections = self.detector.detect(frame)
-        infer_ms = (time.perf_counter() - t0) * 1e3
-        det_msg = Detections(header=header, image_width=w, image_height=h, detections=detections,
-                             quality=quality, model=self.detector.model_name,
-                             inference_ms=infer_ms)
-        if not self.settings.floor:
-            return FrameResult(det_msg, None, frame, None, infer_ms)
-        use_image = not (quality.degraded and quality.reason in ("dark", "smoke"))
-        floor = assess_floor(frame, (w, h), self.floor_config,
-                             lidar_mask=self._lidar_mask(msg.header.stamp, (w, h)),
-                             plane=self._plane(), use_image=use_image)
-        return FrameResult(det_msg, floor.message(header, w, h), frame, floor, infer_ms)
-
-
-def overlay(frame: np.ndarray, detections: Detections, floor: FloorResult | None) -> np.ndarray:
-    """The frame with the floor (green), floor obstacles (orange), detections and quality."""
-    out = frame.copy()
-    if floor is not None and floor.mask.any():
-        mask = cv2.resize(floor.mask, (out.shape[1], out.shape[0]),
-                          interpolation=cv2.INTER_NEAREST) > 0
-        out[mask] = (out[mask] * 0.6 + np.array([0, 160, 0]) * 0.4).astype(np.uint8)
-        for obs in floor.obstacles:
-            x1, y1, x2, y2 = (int(v) for v in obs.box)
-            cv2.rectangle(out, (x1, y1), (x2, y2), (0, 140, 255), 2)
-            text = f"{obs.height_m:.2f} m" if obs.height_m is not None else "obstacle"
-            cv2.putText(out, text, (x1, max(12, y1 - 4)), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                        (0, 140, 255), 1)
-    colours = {"victim": (0, 0, 255), "door": (255, 128, 0), "window": (255, 255, 0)}
-    for det in detections.detections:
-        x1, y1, x2, y2 = (int(v) for v in det.box)
-        colour = colours.get(det.role, (200, 200, 200))
-        cv2.rectangle(out, (x1, y1), (x2, y2), colour, 2)
-        cv2.putText(out, f"{det.label} {det.score:.2f}", (x1, max(12, y1 - 4)),
-                    cv2.FONT_HERSHEY_SIMPLEX, 0.5, colour, 1)
-    q: ImageQuality = detections.quality
-    status = f"degraded: {q.reason}" if q.degraded else "ok"
-    if floor is not None:
-        status += f" | floor {'accessible' if floor.accessible else 'NOT accessible'} ({floor.shape})"
-    cv2.putText(out, status, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
-    return out
 
 
 def detector_config(settings: VisionSettings) -> DetectorConfig:

@@ -34,7 +34,7 @@ test: setup models
 
 lint: setup
 	$(VENV)/bin/ruff check .
-	$(VENV)/bin/mypy common services bench
+	$(VENV)/bin/mypy common services bench evaluation
 
 bench: setup models
 	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done

@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common.allocator import keep_freed_memory  # noqa: E402
 from common.data import data_root  # noqa: E402
 from common.datasets.kitti import KittiObjectFrame, iter_object_frames  # noqa: E402
-from services.lidar.evaluate import Report, score_frame  # noqa: E402
+from evaluation.lidar import Report, score_frame  # noqa: E402
 from services.lidar.params import LidarParams  # noqa: E402
 from services.lidar.pipeline import process  # noqa: E402
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.geometry import invert, project
+from common.geometry import invert, iou_matrix, project
 from common.messages import Plane
 from services.fusion import associate as assoc
 from services.fusion.params import FusionParams
@@ -62,7 +62,7 @@ def test_nearest_to_centre_breaks_an_iou_tie() -> None:
     left = [30, 0, 50, 100]
     centred = [45, -50, 55, 150]
     boxes = np.array([left, centred], dtype=float)
-    iou = assoc.iou_matrix(boxes, det)[:, 0]
+    iou = iou_matrix(boxes, det)[:, 0]
     assert iou[0] == pytest.approx(iou[1])
     m = assoc.match(boxes, np.ones(2, bool), det, min_iou=0.1, centre_weight=0.05)
     assert [(x.cluster, x.detection) for x in m] == [(1, 0)]

@@ -10,8 +10,8 @@ import pytest
 
 from common.datasets.kitti import iter_object_frames
 from common.messages import Detection
+from evaluation.fusion import Criteria, evaluate, frame_inputs, report
 from services.fusion.core import Fusion
-from services.fusion.evaluate import Criteria, evaluate, frame_inputs, report
 
 Detect = Callable[[np.ndarray], list[Detection]]
 

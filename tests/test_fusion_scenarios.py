@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evaluation.scenarios import MODALITIES, Criteria, run, summary, table
 from services.fusion.openings import prepare
 from services.fusion.params import FusionParams
 from services.fusion.scan2d import locate_box, scan_objects
-from services.fusion.scenarios import MODALITIES, Criteria, run, summary, table
 from services.vision.detector import Detector
 from tests.test_fusion_openings import corridor_wall
 from tests.test_fusion_support import calibration, door_box, ray_scan

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from common.datasets.kitti import iter_object_frames
-from services.lidar.evaluate import MAX_GROUND_ANGLE_DEG, MAX_GROUND_HEIGHT_M, check_ground
+from evaluation.lidar import MAX_GROUND_ANGLE_DEG, MAX_GROUND_HEIGHT_M, check_ground
 from services.lidar.ground import envelope
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process

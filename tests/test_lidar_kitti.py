@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from common.datasets.kitti import iter_object_frames
-from services.lidar.evaluate import CLASSES, main
+from evaluation.lidar import CLASSES, main
 from services.lidar.pipeline import process
 
 

@@ -12,6 +12,7 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from common.data import data_root
+from common.geometry import iou_matrix
 from services.vision import models
 from services.vision.detector import (
     Detector,
@@ -201,8 +202,6 @@ def test_yolov3_tiny_finds_the_people_on_real_photos() -> None:
 
 
 def test_kitti_pedestrian_is_found() -> None:
-    from services.vision.evaluate import iou_matrix
-
     det = Detector(installed())
     img = real_image("kitti", "object", "image_2", "000000.png")
     people = [d for d in det.detect(img) if d.role == "victim"]

@@ -10,8 +10,8 @@ import pytest
 
 from common.datasets.kitti import KittiLabel
 from common.messages import Detection
+from evaluation.vision import ClassScore, main, score_frame
 from services.vision import models
-from services.vision.evaluate import ClassScore, main, score_frame
 
 CI = os.environ.get("CI", "").lower() == "true"
 

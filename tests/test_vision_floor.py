@@ -10,16 +10,15 @@ import pytest
 
 from common.data import data_root
 from common.messages import FloorObstacle
+from evaluation.floor import FloorTruth, score_floor
 from services.vision.floor import (
     FloorConfig,
     FloorPlane,
     FloorResult,
-    FloorTruth,
     assess_floor,
     expected_floor,
     free_ahead,
     lidar_floor_mask,
-    score_floor,
 )
 
 CI = os.environ.get("CI", "").lower() == "true"
@@ -278,7 +277,7 @@ def result_with(*boxes: tuple[float, float, float, float]) -> FloorResult:
 
 def test_score_counts_ignored_objects_as_neither_found_nor_false(monkeypatch: pytest.MonkeyPatch
                                                                 ) -> None:
-    import services.vision.floor as floor_mod
+    import evaluation.floor as floor_mod
 
     found, person, wall = (100, 100, 200, 200), (300, 100, 340, 260), (500, 0, 639, 300)
     monkeypatch.setattr(floor_mod, "assess_floor",

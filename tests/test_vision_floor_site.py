@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from evaluation.floor import evaluate, frame_truth
 from services.sim.world import FLOOR
-from services.vision.floor_eval import evaluate, frame_truth
 
 
 def test_floor_accessibility_and_obstacles_on_the_default_site() -> None:

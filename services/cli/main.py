@@ -32,11 +32,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
 
 #: ``sarbot eval WHAT`` → module:function
 EVALS: dict[str, str] = {
-    "lidar": "services.lidar.evaluate:main",
-    "vision": "services.vision.evaluate:main",
-    "fusion": "services.fusion.evaluate:main",
-    "scenarios": "services.fusion.scenarios:main",
-    "floor": "services.vision.floor_eval:main",
+    "lidar": "evaluation.lidar:main",
+    "vision": "evaluation.vision:main",
+    "fusion": "evaluation.fusion:main",
+    "scenarios": "evaluation.scenarios:main",
+    "floor": "evaluation.floor:main",
 }
 
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from common.geometry import invert
+from common.geometry import invert, iou_matrix
 from common.messages import Calibration, Cluster, Plane
 
 #: Corner k of a unit box has sign (k&1, k&2, k&4) → (+/−) along its length, width, height.
@@ -99,19 +99,6 @@ def project_boxes(corners: np.ndarray, P: np.ndarray, t_cam: np.ndarray, width: 
     boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0.0, float(height))
     visible = front & (boxes[:, 2] > boxes[:, 0]) & (boxes[:, 3] > boxes[:, 1])
     return Projection(boxes, visible, behind)
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """N×M intersection over union of xyxy boxes."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_a = np.prod(np.clip(a[:, 2:] - a[:, :2], 0, None), axis=1)
-    area_b = np.prod(np.clip(b[:, 2:] - b[:, :2], 0, None), axis=1)
-    union = area_a[:, None] + area_b[None, :] - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
 @dataclass(frozen=True)

@@ -48,9 +48,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from common.geometry import transform
+from common.geometry import iou_matrix, transform
 from common.messages import Calibration, Clusters, FusedObject, Plane
-from services.fusion.associate import iou_matrix
 from services.fusion.core import Fusion
 from services.fusion.openings import Beams, door_state, prepare, wall_gaps
 from services.fusion.params import FusionParams
@@ -293,7 +292,8 @@ def run(name: str, stride: int, max_frames: int | None, params: FusionParams, cr
     from services.lidar.pipeline import process, to_messages
     from services.sim.render import Simulator
     from services.sim.scene import scenario
-    from services.vision.service import Vision, VisionSettings
+    from services.vision.pipeline import Vision
+    from services.vision.service import VisionSettings
 
     scene = scenario(name)
     sim = Simulator(scene)

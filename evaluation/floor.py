@@ -23,14 +23,17 @@ from __future__ import annotations
 
 import argparse
 import json
-from collections.abc import Iterable, Iterator
+import time
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
+from common.geometry import iou_matrix
 from common.messages import Box2D
-from services.vision.floor import FloorConfig, FloorPlane, FloorTruth, score_floor
+from services.vision.floor import FloorConfig, FloorPlane, assess_floor
 
 if TYPE_CHECKING:
     from services.sim.render import Simulator
@@ -47,6 +50,111 @@ TRUTH_DEFINITION = (
     "visible floor right below it along >= 3 render columns; people, ceiling slabs and "
     "smaller or floating obstacles are ignored (a detection on them is neither found nor "
     "false); found = box IoU >= 0.3, one to one; heights only where the top is in view")
+
+
+@dataclass(frozen=True)
+class FloorTruth:
+    """Ground truth of one frame.
+
+    ``obstacles`` are the scored ones (visible, standing on the floor in view), with their
+    ``heights`` (m, None where the top is out of view); a detection on something in
+    ``ignore`` (too small, not on the floor, a person) is neither found nor false.
+    ``floor`` is the frame's floor pixels (H×W bool) when known.
+    """
+
+    accessible: bool
+    obstacles: Sequence[Box2D] = ()
+    heights: Sequence[float | None] = ()
+    ignore: Sequence[Box2D] = ()
+    floor: np.ndarray | None = None
+
+
+@dataclass
+class FloorScore:
+    frames: int = 0
+    correct: int = 0
+    obstacles: int = 0
+    found: int = 0
+    reported: int = 0
+    false: int = 0
+    ignored: int = 0
+    ious: list[float] = field(default_factory=list)
+    height_errors: list[float] = field(default_factory=list)  # m, |found − true|
+    ms: list[float] = field(default_factory=list)  # assess_floor per frame
+
+    @property
+    def accuracy(self) -> float:
+        return self.correct / self.frames if self.frames else 1.0
+
+    @property
+    def obstacle_recall(self) -> float:
+        return self.found / self.obstacles if self.obstacles else 1.0
+
+    @property
+    def obstacle_precision(self) -> float:
+        counted = self.reported - self.ignored
+        return (counted - self.false) / counted if counted else 1.0
+
+
+def _intersection(a: Sequence[float], b: Sequence[float]) -> float:
+    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    return iw * ih
+
+
+def _mask_iou(pred: np.ndarray, truth: np.ndarray) -> float:
+    pred = cv2.resize(pred.astype(np.uint8), (truth.shape[1], truth.shape[0]),
+                      interpolation=cv2.INTER_NEAREST).astype(bool)
+    union = np.logical_or(pred, truth).sum()
+    return float(np.logical_and(pred, truth).sum() / union) if union else 1.0
+
+
+def score_floor(
+    samples: Iterable[tuple[np.ndarray, FloorTruth]], config: FloorConfig | None = None,
+    iou: float = 0.3, plane: FloorPlane | None = None,
+) -> FloorScore:
+    """Accessibility accuracy, floor IoU, and obstacle recall/precision (box IoU ≥ ``iou``,
+    greedy one-to-one) on frames whose truth is accessible (obstacles are only looked for
+    on accessible floors), with the height error of the found ones."""
+    score = FloorScore()
+    for image, truth in samples:
+        t0 = time.perf_counter()
+        result = assess_floor(image, config=config, plane=plane)
+        score.ms.append((time.perf_counter() - t0) * 1e3)
+        score.frames += 1
+        score.correct += result.accessible == truth.accessible
+        if truth.floor is not None:
+            score.ious.append(_mask_iou(result.mask > 0, truth.floor))
+        if not truth.accessible:
+            continue
+        score.obstacles += len(truth.obstacles)
+        score.reported += len(result.obstacles)
+        boxes = np.array([o.box for o in result.obstacles], dtype=np.float64).reshape(-1, 4)
+        ious = iou_matrix(boxes, np.array(truth.obstacles, dtype=np.float64).reshape(-1, 4))
+        ignore_ious = iou_matrix(boxes, np.array(truth.ignore, dtype=np.float64).reshape(-1, 4))
+        pairs = sorted(((float(ious[i, j]), i, j) for i in range(len(result.obstacles))
+                        for j in range(len(truth.obstacles))), reverse=True)
+        matched: dict[int, int] = {}
+        for overlap, i, j in pairs:
+            if overlap >= iou and i not in matched and j not in matched.values():
+                matched[i] = j
+        score.found += len(matched)
+        for i, obs in enumerate(result.obstacles):
+            if i in matched:
+                j = matched[i]
+                true_h = truth.heights[j] if j < len(truth.heights) else None
+                if true_h is not None and obs.height_m is not None:
+                    score.height_errors.append(abs(obs.height_m - true_h))
+            elif any(ignore_ious[i, k] >= iou or _intersection(obs.box, b) >= 0.5 * _area(obs.box)
+                     for k, b in enumerate(truth.ignore)):
+                score.ignored += 1
+            else:
+                score.false += 1
+    return score
+
+
+def _area(box: Sequence[float]) -> float:
+    return max(0.0, box[2] - box[0]) * max(0.0, box[3] - box[1])
 
 
 def site_plane(sim: Simulator) -> FloorPlane:

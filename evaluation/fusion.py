@@ -36,15 +36,13 @@ from scipy.optimize import linear_sum_assignment
 from common.datasets.kitti import (
     EVAL_CLASSES,
     DatasetError,
-    KittiLabel,
     KittiObjectFrame,
-    eval_class,
     iter_object_frames,
     plane_in_velo,
 )
-from common.geometry import project
+from common.geometry import iou_matrix
 from common.messages import Calibration, Clusters, Detection, Detections, FusedObject, Header, Plane
-from services.fusion.associate import iou_matrix
+from evaluation.kitti import Target, targets
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
 
@@ -66,53 +64,10 @@ class Criteria:
 
 
 @dataclass(frozen=True)
-class Target:
-    frame: str
-    cls: str
-    xy: np.ndarray  # velodyne frame, bird's eye
-    n_points: int
-
-
-@dataclass(frozen=True)
 class Prediction:
     cls: str
     xy: np.ndarray
     source: str  # which sensors: "camera", "lidar3d", "camera+lidar3d"
-
-
-def points_in_box(label: KittiLabel, cam_points: np.ndarray) -> int:
-    """LiDAR points (rectified camera frame, N×3) inside the label's 3D box."""
-    h, w, l = label.dimensions
-    c, s = np.cos(label.rotation_y), np.sin(label.rotation_y)
-    d = cam_points - np.array(label.location)
-    x = c * d[:, 0] - s * d[:, 2]  # into the box frame (rotation about y by -ry)
-    z = s * d[:, 0] + c * d[:, 2]
-    inside = (np.abs(x) <= l / 2) & (np.abs(z) <= w / 2) & (d[:, 1] <= 0) & (d[:, 1] >= -h)
-    return int(inside.sum())
-
-
-def targets(frame: KittiObjectFrame, points: np.ndarray, calib: Calibration,
-            criteria: Criteria) -> list[Target]:
-    """The labelled objects that count (module docstring)."""
-    t_velo_cam = np.linalg.inv(calib.T_cam_lidar3d)
-    cam_pts = points[:, :3] @ calib.T_cam_lidar3d[:3, :3].T + calib.T_cam_lidar3d[:3, 3]
-    out = []
-    for label in frame.labels():
-        cls = eval_class(label.type)
-        if cls is None:
-            continue
-        centre_cam = label.center_cam()
-        centre = t_velo_cam[:3, :3] @ centre_cam + t_velo_cam[:3, 3]
-        if np.hypot(centre[0], centre[1]) > criteria.max_range:
-            continue
-        uv, depth = project(calib.P, calib.T_cam_lidar3d, centre[None])
-        u, v = uv[0]
-        if depth[0] <= 0 or not (0 <= u < calib.image_width and 0 <= v < calib.image_height):
-            continue
-        n = points_in_box(label, cam_pts)
-        if n >= criteria.min_points:
-            out.append(Target(frame.name, cls, centre[:2].copy(), n))
-    return out
 
 
 def kitti_class(obj: FusedObject, ridden: np.ndarray) -> str | None:
@@ -218,7 +173,9 @@ def frame_inputs(root: Path, detect: Any, criteria: Criteria) -> Iterable[FrameI
         h, w = image.shape[:2]
         dets = Detections(header=header, image_width=w, image_height=h, detections=detect(image),
                           quality=assess(image))
-        yield FrameInputs(frame, calib, clusters, dets, targets(frame, points, calib, criteria))
+        yield FrameInputs(frame, calib, clusters, dets,
+                          targets(frame, points, calib, max_range=criteria.max_range,
+                                  min_points=criteria.min_points))
 
 
 def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,

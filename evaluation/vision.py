@@ -20,13 +20,12 @@ from typing import Any
 import numpy as np
 
 from common.datasets.kitti import DatasetError, KittiLabel, iter_object_frames
+from common.geometry import iou_matrix
 from common.messages import Detection
+from evaluation.kitti import GT_TYPES, coverage_matrix, split_labels
 
-#: Evaluated class → KITTI label types counted for it, and COCO labels that detect it.
-GT_TYPES = {"Pedestrian": ("Pedestrian", "Cyclist"), "Car": ("Car",)}
+#: Evaluated class → COCO labels that detect it.
 DETECTED_BY = {"Pedestrian": ("person",), "Car": ("car", "truck", "bus")}
-#: Label types that neither count nor make a detection a false positive.
-IGNORED_TYPES = ("Van", "Truck", "Tram", "Person_sitting", "Misc", "DontCare")
 #: Detector settings for KITTI's wide 1242×375 frames: 250 px tiles (each enlarged to the
 #: 416 px input, so a 25 px car becomes 42 px) on top of the whole-frame pass, and a higher
 #: threshold for vehicles than for persons (a missed person costs more than a false one).
@@ -35,28 +34,6 @@ EVAL_SETTINGS: dict[str, Any] = {
     "score_threshold": 0.25,
     "class_thresholds": {"car": 0.35, "truck": 0.35, "bus": 0.35},
 }
-
-
-def iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of every box in ``a`` (N×4 xyxy) with every box in ``b`` (M×4)."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    area_a = np.prod(a[:, 2:] - a[:, :2], axis=1)
-    area_b = np.prod(b[:, 2:] - b[:, :2], axis=1)
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
-
-
-def coverage_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Fraction of each box in ``a`` that lies inside each box in ``b``."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    lt = np.maximum(a[:, None, :2], b[None, :, :2])
-    rb = np.minimum(a[:, None, 2:], b[None, :, 2:])
-    inter = np.prod(np.clip(rb - lt, 0, None), axis=2)
-    return inter / np.maximum(np.prod(a[:, 2:] - a[:, :2], axis=1)[:, None], 1e-9)
 
 
 @dataclass
@@ -78,29 +55,12 @@ class ClassScore:
         return self.tp / self.n if self.n else 1.0
 
 
-def _split_labels(
-    labels: Sequence[KittiLabel], cls: str, min_height: float, max_occlusion: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """(counted boxes, ignored boxes) of one frame for one evaluated class."""
-    counted: list[tuple[float, float, float, float]] = []
-    ignored: list[tuple[float, float, float, float]] = []
-    for lab in labels:
-        height = lab.bbox[3] - lab.bbox[1]
-        if lab.type in GT_TYPES[cls]:
-            ok = height >= min_height and lab.occluded <= max_occlusion
-            (counted if ok else ignored).append(lab.bbox)
-        elif lab.type in IGNORED_TYPES:
-            ignored.append(lab.bbox)
-    return (np.array(counted, dtype=np.float64).reshape(-1, 4),
-            np.array(ignored, dtype=np.float64).reshape(-1, 4))
-
-
 def score_frame(
     detections: Sequence[Detection], labels: Sequence[KittiLabel], score: ClassScore, cls: str,
     frame: str = "", iou: float = 0.5, min_height: float = 25.0, max_occlusion: int = 1,
 ) -> None:
     """Add one frame's matches for class ``cls`` to ``score``."""
-    gt, ignore = _split_labels(labels, cls, min_height, max_occlusion)
+    gt, ignore = split_labels(labels, cls, min_height, max_occlusion)
     dets = sorted((d for d in detections if d.label in DETECTED_BY[cls]), key=lambda d: -d.score)
     boxes = np.array([d.box for d in dets], dtype=np.float64).reshape(-1, 4)
     ious = iou_matrix(boxes, gt)

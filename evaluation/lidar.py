@@ -23,13 +23,12 @@ import numpy as np
 from common.datasets.kitti import (
     EVAL_CLASSES,
     DatasetError,
-    KittiLabel,
     KittiObjectFrame,
-    eval_class,
     iter_object_frames,
     plane_in_velo,
 )
-from common.geometry import CalibrationError, project, transform
+from common.geometry import CalibrationError
+from evaluation.kitti import Target, targets
 from services.lidar.ground import PlaneFit
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
@@ -39,26 +38,12 @@ MAX_GROUND_ANGLE_DEG = 2.0
 MAX_GROUND_HEIGHT_M = 0.10
 
 
-def points_in_box(label: KittiLabel, t_cam_velo: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-    """Mask of the velodyne points inside the label's 3D box."""
-    cam = transform(t_cam_velo, xyz) - np.asarray(label.location)
-    h, w, length = label.dimensions
-    c, s = math.cos(label.rotation_y), math.sin(label.rotation_y)
-    along = c * cam[:, 0] - s * cam[:, 2]
-    across = s * cam[:, 0] + c * cam[:, 2]
-    return (
-        (np.abs(along) <= length / 2) & (np.abs(across) <= w / 2)
-        & (cam[:, 1] <= 0) & (cam[:, 1] >= -h)
-    )
-
-
 @dataclass(frozen=True)
-class Target:
-    frame: str
-    cls: str
-    center: np.ndarray  # velodyne frame
-    n_points: int
-    error_m: float | None  # distance to the nearest cluster centre (None: no clusters)
+class Scored:
+    """A counted object and its distance to the nearest cluster centre (None: no clusters)."""
+
+    target: Target
+    error_m: float | None
 
 
 @dataclass(frozen=True)
@@ -78,12 +63,12 @@ class GroundCheck:
 @dataclass
 class Report:
     radius: float
-    targets: list[Target] = field(default_factory=list)
+    targets: list[Scored] = field(default_factory=list)
     ground: list[GroundCheck] = field(default_factory=list)
     frames: int = 0
 
     def summary(self, cls: str | None = None) -> dict[str, float | int | None]:
-        chosen = [t for t in self.targets if cls is None or t.cls == cls]
+        chosen = [t for t in self.targets if cls is None or t.target.cls == cls]
         hits = [t.error_m for t in chosen if t.error_m is not None and t.error_m <= self.radius]
         return {
             "n": len(chosen),
@@ -109,41 +94,15 @@ def check_ground(
     return GroundCheck(frame.name, angle, fit.d - float(ref[3]))
 
 
-def frame_targets(
-    frame: KittiObjectFrame, cloud: np.ndarray, *, max_range: float, min_points: int
-) -> list[tuple[str, np.ndarray, int]]:
-    """(class, box centre in the velodyne frame, LiDAR points in the box) of what counts."""
-    calib = frame.calibration()
-    t_cam_velo = calib.T_cam_lidar3d
-    t_velo_cam = np.linalg.inv(t_cam_velo)
-    xyz = cloud[:, :3].astype(np.float64)
-    out = []
-    for label in frame.labels():
-        cls = eval_class(label.type)
-        if cls is None:
-            continue
-        centre = (t_velo_cam @ np.append(label.center_cam(), 1.0))[:3]
-        if math.hypot(centre[0], centre[1]) > max_range:
-            continue
-        uv, depth = project(calib.P, t_cam_velo, centre[None, :])
-        if not (depth[0] > 0 and 0 <= uv[0, 0] < calib.image_width
-                and 0 <= uv[0, 1] < calib.image_height):
-            continue
-        n_pts = int(points_in_box(label, t_cam_velo, xyz).sum())
-        if n_pts >= min_points:
-            out.append((cls, centre, n_pts))
-    return out
-
-
 def score_frame(
     frame: KittiObjectFrame, cloud: np.ndarray, centres: np.ndarray, report: Report, *,
     max_range: float, min_points: int,
 ) -> None:
     """Add the frame's targets, each with its distance to the nearest of ``centres``."""
-    for cls, centre, n_pts in frame_targets(frame, cloud, max_range=max_range,
-                                            min_points=min_points):
-        err = float(np.linalg.norm(centres - centre[:2], axis=1).min()) if len(centres) else None
-        report.targets.append(Target(frame.name, cls, centre, n_pts, err))
+    for target in targets(frame, cloud, frame.calibration(), max_range=max_range,
+                          min_points=min_points):
+        err = float(np.linalg.norm(centres - target.xy, axis=1).min()) if len(centres) else None
+        report.targets.append(Scored(target, err))
     report.frames += 1
 
 

@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
     """``sarbot eval fusion DIR [--json]``."""
     from services.vision.detector import Detector
     from services.vision.models import ModelError, model_path
-    from services.vision.service import VisionSettings, detector_config
+    from services.vision.params import VisionParams
 
     parser = argparse.ArgumentParser(prog="sarbot eval fusion", description=__doc__.splitlines()[0])
     parser.add_argument("dir", type=Path, help="KITTI object folder (velodyne/, image_2/, calib/, label_2/)")
@@ -234,8 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     crit = Criteria()
     try:
-        settings = VisionSettings.build({"threads": args.threads})
-        detector = Detector(args.model or model_path(), detector_config(settings))
+        detector = Detector(args.model or model_path(), VisionParams(threads=args.threads).detector_config())
         scores = evaluate(frame_inputs(args.dir, detector.detect, crit), criteria=crit)
     except (ModelError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)

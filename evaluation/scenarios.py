@@ -292,13 +292,13 @@ def run(name: str, stride: int, max_frames: int | None, params: FusionParams, cr
     from services.lidar.pipeline import process, to_messages
     from services.sim.render import Simulator
     from services.sim.scene import scenario
+    from services.vision.params import VisionParams
     from services.vision.pipeline import Vision
-    from services.vision.service import VisionSettings
 
     scene = scenario(name)
     sim = Simulator(scene)
     calib = sim.calibration()
-    vision = Vision(VisionSettings.build({}), detector)
+    vision = Vision(VisionParams(), detector)
     vision.calibration = calib
     lidar_params = LidarParams()
     jambs = {d.id: d.jambs for d in sim.ground_truth().doors}
@@ -357,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.sim.scene import SCENARIOS
     from services.vision.detector import Detector
     from services.vision.models import ModelError, model_path
-    from services.vision.service import VisionSettings, detector_config
+    from services.vision.params import VisionParams
 
     parser = argparse.ArgumentParser(prog="sarbot eval scenarios", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -368,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stride < 1:
         parser.error("--stride must be ≥ 1")
     try:
-        detector = Detector(model_path(), detector_config(VisionSettings.build({})))
+        detector = Detector(model_path(), VisionParams().detector_config())
     except ModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

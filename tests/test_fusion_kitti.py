@@ -20,13 +20,13 @@ Detect = Callable[[np.ndarray], list[Detection]]
 def detect() -> Detect:
     from services.vision.detector import Detector
     from services.vision.models import ModelError, model_path
-    from services.vision.service import VisionSettings, detector_config
+    from services.vision.params import VisionParams
 
     try:
         path = model_path()
     except ModelError as exc:
         pytest.skip(str(exc))
-    return Detector(path, detector_config(VisionSettings.build({}))).detect
+    return Detector(path, VisionParams().detector_config()).detect
 
 
 def kitti(data: Path) -> Path:

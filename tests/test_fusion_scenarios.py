@@ -36,10 +36,10 @@ def test_locate_box_takes_the_nearest_returns_in_the_box() -> None:
 @pytest.fixture(scope="module")
 def detector() -> Detector:
     from services.vision.models import ModelError, model_path
-    from services.vision.service import VisionSettings, detector_config
+    from services.vision.params import VisionParams
 
     try:
-        return Detector(model_path(), detector_config(VisionSettings.build({})))
+        return Detector(model_path(), VisionParams().detector_config())
     except ModelError as exc:
         pytest.skip(str(exc))
 

@@ -15,8 +15,8 @@ from services.vision import models
 from services.vision.detector import Detector
 from services.vision.frames import ImageError
 from services.vision.overlay import overlay
+from services.vision.params import VisionParams
 from services.vision.pipeline import Vision
-from services.vision.service import VisionSettings, detector_config
 
 CI = os.environ.get("CI", "").lower() == "true"
 
@@ -29,8 +29,8 @@ def vision() -> Vision:
         if CI:
             raise
         pytest.skip(f"model not installed ({exc})")
-    settings = VisionSettings.build({"threads": 1})
-    return Vision(settings, Detector(path, detector_config(settings)))
+    params = VisionParams(threads=1)
+    return Vision(params, Detector(path, params.detector_config()))
 
 
 def image_msg(img: np.ndarray, stamp: float) -> CompressedImage:

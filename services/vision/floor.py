@@ -32,48 +32,77 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic_settings import NoDecode
 
 from common.geometry import project
 from common.messages import Box2D, Calibration, FloorAssessment, FloorObstacle, Header
 
 
-@dataclass(frozen=True)
-class FloorConfig:
-    """Floor segmentation, shape and obstacle settings (image sizes in working pixels)."""
+class FloorConfig(BaseModel):
+    """Floor segmentation, shape and obstacle settings (image sizes in working pixels).
 
-    work_width: int = 320
-    seed_height: float = 0.08  # bottom share of the frame that seeds the floor
-    seed_width: float = 0.3  # central share of the frame's width that seeds the floor
-    color_distance: float = 3.5  # Mahalanobis distance (r, g chromaticity) still counted as floor
-    chroma_noise: float = 0.008  # added to the seed's chromaticity spread (JPEG, sensor noise)
-    intensity_range: tuple[float, float] = (0.2, 3.0)  # of the seed's median intensity
-    max_range_m: float = 15.0  # floor prior: floor points at most this far from the camera
-    min_floor_fraction: float = 0.02
-    min_height_fraction: float = 0.2  # of the frame's height
-    max_taper: float = 0.5  # top-band width / bottom-band width of an accessible floor
-    robot_width_m: float = 0.5  # the strip ahead that must be floor (with a floor plane)
-    ahead_m: float = 2.0  # how far the robot must be able to drive straight on
-    open_kernel: int = 5  # the paper's opening, then closing, of the obstacle evidence
-    close_kernel: int = 5
-    min_segment: float = 8.0  # px, LSD segments kept
-    min_obstacle_fraction: float = 0.001  # of the frame's area
-    min_seed: int = 8  # px of a non-floor blob inside the expected floor
-    min_contact: int = 3  # columns in which it stands right above floor pixels
-    min_wall_support: int = 12  # floor boundary pixels along a wall's base line
-    min_wall_length: float = 30.0  # px that they span
-    wall_tolerance: float = 1.5  # px from that line
-    wall_spread: float = 0.02  # rad: lines this close to the outermost are the same wall
-    wall_gap: float = 4.0  # px: a gap along the line longer than this ends a stretch
-    wall_piece: float = 3.0  # px: shorter stretches only cross the line
-    wall_from_vanishing: float = 20.0  # px: nearer the vanishing point, every line fits
-    lidar_ground_tolerance: float = 0.15  # m from the ground plane
-    lidar_point_radius: int = 4
+    A frozen model, so each field is also a setting of the vision service (``--max-taper``).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    work_width: int = Field(default=320, description="the floor is assessed at this width, px")
+    seed_height: float = Field(default=0.08, description="bottom share of the frame that seeds the floor")
+    seed_width: float = Field(
+        default=0.3, description="central share of the frame's width that seeds the floor")
+    color_distance: float = Field(
+        default=3.5, description="Mahalanobis distance (r, g chromaticity) still counted as floor")
+    chroma_noise: float = Field(
+        default=0.008, description="added to the seed's chromaticity spread (JPEG, sensor noise)")
+    intensity_range: Annotated[tuple[float, float], NoDecode] = Field(
+        default=(0.2, 3.0), description="floor intensity, of the seed's median (low,high)")
+    max_range_m: float = Field(
+        default=15.0, description="floor prior: floor points at most this far from the camera, m")
+    min_floor_fraction: float = Field(default=0.02, description="of the frame, for any floor")
+    min_height_fraction: float = Field(default=0.2, description="of the frame's height, for a floor")
+    max_taper: float = Field(
+        default=0.5, description="top-band width / bottom-band width of an accessible floor")
+    robot_width_m: float = Field(
+        default=0.5, description="the strip ahead that must be floor (with a floor plane), m")
+    ahead_m: float = Field(default=2.0, description="how far the robot must be able to drive on, m")
+    open_kernel: int = Field(default=5, description="the opening of the obstacle evidence, px")
+    close_kernel: int = Field(default=5, description="then its closing, px")
+    min_segment: float = Field(default=8.0, description="LSD segments kept, px")
+    min_obstacle_fraction: float = Field(default=0.001, description="of the frame's area")
+    min_seed: int = Field(default=8, description="px of a non-floor blob inside the expected floor")
+    min_contact: int = Field(
+        default=3, description="columns in which an obstacle stands right above floor pixels")
+    min_wall_support: int = Field(
+        default=12, description="floor boundary pixels along a wall's base line")
+    min_wall_length: float = Field(default=30.0, description="px that they span")
+    wall_tolerance: float = Field(default=1.5, description="px from that line")
+    wall_spread: float = Field(
+        default=0.02, description="rad: lines this close to the outermost are the same wall")
+    wall_gap: float = Field(
+        default=4.0, description="px: a gap along the line longer than this ends a stretch")
+    wall_piece: float = Field(default=3.0, description="px: shorter stretches only cross the line")
+    wall_from_vanishing: float = Field(
+        default=20.0, description="px: nearer the vanishing point, every line fits")
+    lidar_ground_tolerance: float = Field(
+        default=0.15, description="LiDAR floor points: at most this far from the ground plane, m")
+    lidar_point_radius: int = Field(default=4, description="LiDAR floor points grow this far, px")
+
+    @field_validator("intensity_range", mode="before")
+    @classmethod
+    def _pair(cls, v: Any) -> Any:
+        """A flag or variable gives the pair as ``low,high`` (or JSON)."""
+        if isinstance(v, str):
+            return json.loads(v) if v.lstrip().startswith("[") else v.split(",")
+        return v
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,12 +24,10 @@ from common.messages import (
     PointCloud,
 )
 from services.vision.detector import Detector
-from services.vision.floor import FloorConfig, FloorPlane, FloorResult, assess_floor, lidar_floor_mask
+from services.vision.floor import FloorPlane, FloorResult, assess_floor, lidar_floor_mask
 from services.vision.frames import decode_image
-from services.vision.quality import QualityThresholds, assess
-
-if TYPE_CHECKING:
-    from services.vision.service import VisionSettings
+from services.vision.params import VisionParams
+from services.vision.quality import assess
 
 
 @dataclass
@@ -56,11 +53,9 @@ class LidarFloor:
 class Vision:
     """Everything per frame, independent of zenoh (the service wires it to the node)."""
 
-    def __init__(self, settings: VisionSettings, detector: Detector) -> None:
-        self.settings = settings
+    def __init__(self, params: VisionParams, detector: Detector) -> None:
+        self.params = params
         self.detector = detector
-        self.floor_config = FloorConfig()
-        self.quality_thresholds = QualityThresholds()
         self.calibration: Calibration | None = None
         self.lidar = LidarFloor()
         self._lock = threading.Lock()
@@ -86,38 +81,38 @@ class Vision:
         calib = self.calibration
         if calib is not None and self.lidar.ground is not None:
             return FloorPlane.from_lidar(*self.lidar.ground, calib)
-        if calib is not None and self.settings.camera_height_m is not None:
-            return FloorPlane.make((0.0, -1.0, 0.0), self.settings.camera_height_m, calib.K)
+        if calib is not None and self.params.camera_height_m is not None:
+            return FloorPlane.make((0.0, -1.0, 0.0), self.params.camera_height_m, calib.K)
         return None
 
     def _lidar_mask(self, stamp: float, size: tuple[int, int]) -> np.ndarray | None:
         calib = self.calibration
         with self._lock:
             points, ground, t = self.lidar.points, self.lidar.ground, self.lidar.points_stamp
-        if (not self.settings.lidar_floor or calib is None or points is None or ground is None
-                or abs(t - stamp) > self.settings.lidar_max_age_s):
+        if (not self.params.lidar_floor or calib is None or points is None or ground is None
+                or abs(t - stamp) > self.params.lidar_max_age_s):
             return None
         if (calib.image_width, calib.image_height) != size:
             return None  # the calibration belongs to another resolution
-        return lidar_floor_mask(points, calib, ground, size, self.floor_config)
+        return lidar_floor_mask(points, calib, ground, size, self.params.floor_config)
 
     def process(self, msg: CompressedImage, seq: int) -> FrameResult:
         """One frame → detections and floor; :class:`ImageError` if the payload is no image."""
-        frame = decode_image(msg.data, self.settings.max_pixels)
+        frame = decode_image(msg.data, self.params.max_pixels)
         h, w = frame.shape[:2]
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id, seq=seq,
                         robot_id=msg.header.robot_id)
-        quality = assess(frame, self.quality_thresholds)
+        quality = assess(frame, self.params.quality)
         t0 = time.perf_counter()
         detections = self.detector.detect(frame)
         infer_ms = (time.perf_counter() - t0) * 1e3
         det_msg = Detections(header=header, image_width=w, image_height=h, detections=detections,
                              quality=quality, model=self.detector.model_name,
                              inference_ms=infer_ms)
-        if not self.settings.floor:
+        if not self.params.floor:
             return FrameResult(det_msg, None, frame, None, infer_ms)
         use_image = not (quality.degraded and quality.reason in ("dark", "smoke"))
-        floor = assess_floor(frame, (w, h), self.floor_config,
+        floor = assess_floor(frame, (w, h), self.params.floor_config,
                              lidar_mask=self._lidar_mask(msg.header.stamp, (w, h)),
                              plane=self._plane(), use_image=use_image)
         return FrameResult(det_msg, floor.message(header, w, h), frame, floor, infer_ms)

@@ -12,25 +12,28 @@ figures do not depend on the camera's resolution):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from common.messages import ImageQuality
 
 WORK_WIDTH = 640
 
 
-@dataclass(frozen=True)
-class QualityThresholds:
-    """When a frame counts as degraded; checked in this order: dark, smoke, blur."""
+class QualityThresholds(BaseModel):
+    """When a frame counts as degraded; checked in this order: dark, smoke, blur.
 
-    dark_brightness: float = 0.12
-    smoke_haze: float = 0.6
-    smoke_contrast: float = 0.12
-    blur_sharpness: float = 12.0
-    dark_channel_patch: int = 15
+    A frozen model, so each field is also a setting of the vision service (``--smoke-haze``).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    dark_brightness: float = Field(default=0.12, description="darker frames are 'dark' (0..1)")
+    smoke_haze: float = Field(default=0.6, description="hazier frames are 'smoke' (0..1) ...")
+    smoke_contrast: float = Field(default=0.12, description="... when their contrast is also below this")
+    blur_sharpness: float = Field(default=12.0, description="less Laplacian variance is 'blur'")
+    dark_channel_patch: int = Field(default=15, description="dark channel window, px")
 
 
 def _work_copy(image: np.ndarray) -> np.ndarray:

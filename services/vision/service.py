@@ -29,10 +29,11 @@ from common.messages import (
     PointCloud,
 )
 from common.node import Node
-from services.vision.detector import Detector, DetectorConfig
-from services.vision.frames import MAX_PIXELS, ImageError
+from services.vision.detector import Detector
+from services.vision.frames import ImageError
 from services.vision.models import ModelError, model_path
 from services.vision.overlay import overlay
+from services.vision.params import VisionParams
 from services.vision.pipeline import Vision
 
 
@@ -41,41 +42,19 @@ class VisionSettings(NodeSettings):
 
     camera: str = Field(default="*", description="camera name to subscribe to ('*': all)")
     model: Path | None = Field(default=None, description="ONNX model (default: the installed one)")
-    threads: int = Field(default=2, ge=1, le=64, description="onnxruntime intra-op threads")
-    score_threshold: float = Field(default=0.25, ge=0, le=1, description="detection score")
-    person_threshold: float = Field(default=0.25, ge=0, le=1, description="score for persons")
-    iou_threshold: float = Field(default=0.45, gt=0, le=1, description="NMS IoU")
-    tiling: bool = Field(default=True, description="add square tiles on wide frames")
-    tile_aspect: float = Field(default=2.0, ge=1, description="tile frames wider than this")
-    tile_size: int | None = Field(default=None, ge=32, description="tile side in pixels")
-    floor: bool = Field(default=True, description="assess the floor and obstacles on it")
-    lidar_floor: bool = Field(default=True, description="use LiDAR ground points for the floor")
-    lidar_max_age_s: float = Field(default=0.5, gt=0, description="scan/frame stamp difference")
-    camera_height_m: float | None = Field(
-        default=None, gt=0, description="level floor this far below the camera, if no LiDAR plane")
     debug_overlay: bool = Field(default=False, description="publish an annotated overlay JPEG")
-    max_pixels: int = Field(default=MAX_PIXELS, ge=1024, description="larger frames are shrunk")
     calib_retry_s: float = Field(default=5.0, gt=0, description="ask for the calibration again")
-
-
-def detector_config(settings: VisionSettings) -> DetectorConfig:
-    return DetectorConfig(
-        score_threshold=settings.score_threshold,
-        class_thresholds={"person": settings.person_threshold},
-        iou_threshold=settings.iou_threshold, threads=settings.threads,
-        tile_aspect=settings.tile_aspect if settings.tiling else None,
-        tile_size=settings.tile_size,
-    )
+    params: VisionParams = Field(default_factory=VisionParams, description="the pipeline's parameters")
 
 
 def main(argv: list[str] | None = None) -> int:
     settings = VisionSettings.load(argv, service="vision")
     try:
-        detector = Detector(settings.model or model_path(), detector_config(settings))
+        detector = Detector(settings.model or model_path(), settings.params.detector_config())
     except (ModelError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    vision = Vision(settings, detector)
+    vision = Vision(settings.params, detector)
     robot = settings.robot_id
     with Node("vision", settings) as node:
         det_pub = node.publisher(keys.detections(robot), Detections, qos="sensor")
@@ -125,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
             if dets.quality.degraded:
                 node.count(f"degraded_{dets.quality.reason}")
 
-        if settings.floor and settings.lidar_floor:
+        if settings.params.floor and settings.params.lidar_floor:
             @node.subscribe(keys.clusters(robot), policy="latest")
             def on_clusters(msg: Clusters) -> None:
                 vision.set_ground(msg)

@@ -35,7 +35,7 @@ from common.datasets.images import JpegCache
 from common.messages import Calibration, CompressedImage, Message, PointCloud
 from common.net import free_port
 from common.node import Node, open_session
-from services.replay.player import NodeSink, PlayOptions, Qos, play
+from common.playback.player import NodeSink, PlayOptions, Qos, play
 from services.replay.sources import Names, kitti_object_recording
 
 REPO = Path(__file__).resolve().parent.parent

@@ -12,11 +12,11 @@ import pytest
 from common.datasets.kitti import DatasetError, read_image, read_timestamps, read_velodyne
 from common.datasets.pcd import write_pcd
 from common.messages import CompressedImage, LaserScan, Odometry, PointCloud
+from common.playback.player import ReplayError
 from services.camera.sources import open_camera
 from services.lidar2d.sources import open_lidar2d
 from services.lidar3d.sources import open_lidar3d
 from services.odom.sources import open_odom
-from services.replay.player import ReplayError
 from tests.test_replay_player import SYNC, raw_drive_with_frames, run
 
 # --- camera -----------------------------------------------------------------------------------

@@ -17,7 +17,8 @@ from common.codec import decode
 from common.config import NodeSettings
 from common.messages import Calibration, Message
 from common.node import Node, get, open_session
-from services.replay.player import PlayOptions, replay
+from common.playback.player import PlayOptions, replay
+from services.replay.sources import open_recording
 from tests.conftest import Proc, endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
@@ -116,6 +117,7 @@ def test_library_entry_point_plays_a_source_through_a_node(
     settings = NodeSettings.build({"connect": [endpoint(router_port)], "robot_id": "r6",
                                    "log_level": "WARNING"})
     with Node("replaylib", settings) as node:
-        summary = replay(str(data / "kitti/object"), node, PlayOptions(speed=0))
+        recording = open_recording(str(data / "kitti/object"), node.robot_id)
+        summary = replay(recording, node, PlayOptions(speed=0))
         wait_for(lambda: tap.count() >= 16, 20, "the 16 messages")
     assert summary.messages == 16 and summary.keys["sar/r6/sensor/lidar3d/top/points"].messages == 8

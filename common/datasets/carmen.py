@@ -29,6 +29,7 @@ from common.datasets.textlog import Bad, iter_lines
 DEFAULT_MAX_RANGE = 80.0
 _NAME = re.compile(r"^[A-Z][A-Z0-9_-]*$")
 MAX_BEAMS = 100_000
+SUFFIXES = (".clf", ".log")
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,6 +139,12 @@ def iter_log(
                 yield CarmenParam(lineno, tokens[1], tokens[2])
         except (ValueError, IndexError) as exc:
             yield Bad(f"{path}:{lineno}", f"unparsable {name}: {exc}")
+
+
+def is_carmen(path: Path) -> bool:
+    """``.clf``/``.log``, possibly compressed (``intel.clf.bz2``, ``aces-corrected.log.gz``)."""
+    suffixes = [s.lower() for s in path.suffixes]
+    return any(s in SUFFIXES for s in suffixes[-2:])
 
 
 def has_odom(path: str | Path, lines: int = 2000) -> bool:

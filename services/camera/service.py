@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from common.playback.driver import DriverSettings, run_driver
 from services.camera.sources import KITTI_RATE_HZ, open_camera
-from services.replay.driver import DriverSettings, run_driver
 
 
 class CameraSettings(DriverSettings):

@@ -20,7 +20,7 @@ from common.datasets.images import IMAGE_SUFFIXES, JpegCache, encode_jpeg, list_
 from common.datasets.kitti import DatasetError, open_raw_drive
 from common.datasets.textlog import Bad
 from common.messages import CompressedImage, Header
-from services.replay.timeline import Entry, Item, Recording, synthetic_times
+from common.playback.timeline import Entry, Item, Recording, synthetic_times
 
 FRAME_ID = "camera"
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".webm", ".mpg", ".mpeg", ".m4v")

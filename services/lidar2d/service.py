@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from common.playback.driver import DriverSettings, run_driver
 from services.lidar2d.sources import open_lidar2d
-from services.replay.driver import DriverSettings, run_driver
 
 
 class Lidar2dSettings(DriverSettings):

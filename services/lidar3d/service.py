@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pydantic import Field
 
+from common.playback.driver import DriverSettings, run_driver
 from services.lidar3d.sources import KITTI_RATE_HZ, open_lidar3d
-from services.replay.driver import DriverSettings, run_driver
 
 
 class Lidar3dSettings(DriverSettings):

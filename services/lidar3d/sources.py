@@ -18,7 +18,7 @@ from common import keys
 from common.datasets.kitti import DatasetError, KittiRawDrive, open_raw_drive, read_velodyne
 from common.datasets.pcd import read_pcd
 from common.messages import Header, PointCloud
-from services.replay.timeline import Entry, Item, Recording, synthetic_times
+from common.playback.timeline import Entry, Item, Recording, synthetic_times
 
 FRAME_ID = "lidar3d"
 KITTI_RATE_HZ = 10.0

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from common import keys
+from common.datasets.carmen import is_carmen
 from common.datasets.kitti import (
     DatasetError,
     KittiRawDrive,
@@ -27,9 +28,9 @@ from common.datasets.kitti import (
 from common.datasets.textlog import Bad
 from common.geometry import CalibrationError, invert
 from common.messages import Odometry
-from services.lidar2d.sources import carmen_recording, is_carmen
-from services.odom.poses import PlanarSite, planar_odometry, pose_odometry
-from services.replay.timeline import Entry, Item, Recording, ready
+from common.playback.carmen import carmen_recording
+from common.playback.poses import PlanarSite, planar_odometry, pose_odometry
+from common.playback.timeline import Entry, Item, Recording, ready
 
 DEFAULT_RATE_HZ = 10.0
 

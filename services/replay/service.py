@@ -20,7 +20,7 @@ from common.datasets.kitti import DatasetError
 from common.geometry import CalibrationError, load_calibration
 from common.keys import InvalidKey
 from common.node import Node
-from services.replay.player import PlayOptions, ReplayError, Summary, replay
+from common.playback.player import PlayOptions, ReplayError, Summary, replay
 from services.replay.sources import Names, is_mcap, open_recording
 
 

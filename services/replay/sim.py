@@ -13,7 +13,7 @@ from urllib.parse import parse_qs
 from common import keys
 from common.datasets.kitti import DatasetError
 from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
-from services.replay.timeline import Entry, Item, Recording, ready
+from common.playback.timeline import Entry, Item, Recording, ready
 from services.sim.render import SimFrame, Simulator
 from services.sim.scene import VARIANTS, SceneError, load_scene
 

@@ -22,17 +22,19 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from common import keys
+from common.datasets.carmen import is_carmen
 from common.datasets.images import JpegCache
 from common.datasets.kitti import DatasetError, KittiRawDrive, iter_object_frames, open_raw_drive
 from common.datasets.mcapio import iter_recording, mcap_files
 from common.datasets.textlog import Bad
 from common.geometry import load_calibration
 from common.messages import KINDS, Calibration
+from common.playback.carmen import carmen_recording
+from common.playback.timeline import Entry, Item, Recording, combine, ready, synthetic_times
 from services.camera.sources import KITTI_RATE_HZ, files_recording
-from services.lidar2d.sources import carmen_recording, is_carmen, open_lidar2d
+from services.lidar2d.sources import open_lidar2d
 from services.lidar3d.sources import scans_recording
 from services.odom.sources import oxts_recording
-from services.replay.timeline import Entry, Item, Recording, combine, ready, synthetic_times
 
 
 @dataclass(frozen=True)

@@ -26,8 +26,8 @@ from common.datasets.textlog import Bad
 from common.geometry import CalibrationError
 from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
 from common.node import Node, Publisher
-from services.replay.calib import CalibrationServer
-from services.replay.timeline import Item, Recording, merge
+from common.playback.calib import CalibrationServer
+from common.playback.timeline import Item, Recording, merge
 
 SENSOR_KINDS: tuple[type[Message], ...] = (CompressedImage, PointCloud, LaserScan, Odometry)
 QosChoice = Literal["auto", "sensor", "events"]
@@ -360,10 +360,7 @@ def _qos(options: PlayOptions, kind: type[Message], live: bool) -> Qos:
     return "sensor"
 
 
-def replay(source: str | Recording, node: Node, options: PlayOptions | None = None) -> Summary:
-    """Play a source (``sarbot replay``'s SOURCE, opened for the node's robot) or an opened
-    recording through a running :class:`Node` (the library entry point)."""
-    from services.replay.sources import open_recording  # local: a driver needs none of the readers
-
-    recording = open_recording(source, node.robot_id) if isinstance(source, str) else source
+def replay(recording: Recording, node: Node, options: PlayOptions | None = None) -> Summary:
+    """Play an opened recording (a driver's source, or ``services.replay.sources.open_recording``)
+    through a running :class:`Node` (the library entry point)."""
     return play(recording, NodeSink(node), options or PlayOptions(), node.wait)

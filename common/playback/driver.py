@@ -15,8 +15,8 @@ from common.datasets.kitti import DatasetError
 from common.geometry import CalibrationError, load_calibration
 from common.keys import InvalidKey
 from common.node import Node
-from services.replay.player import PlayOptions, ReplayError, replay
-from services.replay.timeline import Recording
+from common.playback.player import PlayOptions, ReplayError, replay
+from common.playback.timeline import Recording
 
 
 class DriverSettings(NodeSettings):

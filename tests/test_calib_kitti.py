@@ -8,16 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.datasets.calib import CalibrationError, load_calibration, load_kitti_raw_calib
 from common.datasets.kitti import KittiLabel, iter_object_frames
-from common.geometry import (
-    CalibrationError,
-    load_calibration,
-    load_kitti_raw_calib,
-    project,
-    rigid,
-    rpy_matrix,
-    transform,
-)
+from common.geometry import project, rigid, rpy_matrix, transform
 from common.messages import Calibration
 
 RAW_DATE = "kitti/raw/2011_09_26_drive_0001/2011_09_26"

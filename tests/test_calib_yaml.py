@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
-from common.geometry import CalibrationError, load_calibration, matrix_rpy, project, rpy_matrix
+from common.datasets.calib import CalibrationError, load_calibration
+from common.geometry import matrix_rpy, project, rpy_matrix
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE = REPO / "deploy" / "calib" / "robot-example.yaml"

@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
+from common.datasets import DatasetError
 from common.datasets.images import JpegCache, jpeg_size, list_images, load_jpeg
-from common.datasets.kitti import DatasetError
 
 
 def test_people_photos(data: Path) -> None:

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.datasets import DatasetError
 from common.datasets.kitti import (
-    DatasetError,
     OxtsPacket,
     open_raw_drive,
     oxts_pose,

@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from common.codec import DecodeError, encode
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 from common.datasets.mcapio import (
     McapWriter,
     iter_recording,

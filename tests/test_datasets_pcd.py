@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.datasets.kitti import DatasetError, read_velodyne
+from common.datasets import DatasetError
+from common.datasets.kitti import read_velodyne
 from common.datasets.pcd import read_pcd, write_pcd
 
 #: The header layout of PCL's own documentation example (``pcd_file_format``): x y z rgb.

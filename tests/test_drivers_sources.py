@@ -9,7 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from common.datasets.kitti import DatasetError, read_image, read_timestamps, read_velodyne
+from common.datasets import DatasetError
+from common.datasets.images import read_image
+from common.datasets.kitti import read_timestamps, read_velodyne
 from common.datasets.pcd import write_pcd
 from common.messages import CompressedImage, LaserScan, Odometry, PointCloud
 from common.playback.player import ReplayError

@@ -264,7 +264,7 @@ def test_kitti_raw_drive_streams_merged_by_time_with_the_drive_calibration(tmp_p
 
 
 def test_unknown_sources_are_clear_errors(tmp_path: Path) -> None:
-    from common.datasets.kitti import DatasetError
+    from common.datasets import DatasetError
 
     with pytest.raises(DatasetError, match="no such file or folder"):
         open_recording(str(tmp_path / "missing"), "r1")

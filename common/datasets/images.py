@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
 JPEG_SUFFIXES = (".jpg", ".jpeg")
@@ -55,6 +55,26 @@ def jpeg_size(data: bytes) -> tuple[int, int]:
             break
         pos += 2 + length
     raise ValueError("corrupt JPEG: no frame header with a size")
+
+
+def read_image(path: Path) -> np.ndarray:
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise DatasetError(f"{path}: cannot decode image")
+    return img
+
+
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) of a PNG from its IHDR chunk."""
+    try:
+        with path.open("rb") as f:
+            head = f.read(24)
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read image: {exc.strerror}") from exc
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
+        img = read_image(path)
+        return img.shape[1], img.shape[0]
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
 def encode_jpeg(image: np.ndarray, quality: int) -> bytes:

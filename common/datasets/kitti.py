@@ -8,19 +8,13 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from common.geometry import (
-    homogeneous,
-    invert,
-    load_kitti_object_calib,
-    load_kitti_raw_calib,
-    read_kitti_rigid,
-    rigid,
-    rpy_matrix,
-)
-from common.messages import Calibration
+from common.datasets import DatasetError
+from common.datasets.calib import load_kitti_object_calib, load_kitti_raw_calib, read_kitti_rigid
+from common.datasets.images import png_size, read_image
+from common.geometry import invert, rigid, rpy_matrix
+from common.messages import DEFAULT_ROBOT_ID, Calibration
 
 #: The classes the evaluations score (``sarbot eval lidar|fusion``).
 EVAL_CLASSES = ("Car", "Pedestrian", "Cyclist")
@@ -31,10 +25,6 @@ def eval_class(label_type: str) -> str | None:
     """The evaluated class a label type names, in any case (other KITTI-format sets, such as
     the Argoverse conversion, spell them in capitals), or None."""
     return _EVAL_CLASS_OF.get(label_type.lower())
-
-
-class DatasetError(ValueError):
-    """A data file is missing or malformed; the message names the file (and line)."""
 
 
 @dataclass(frozen=True)
@@ -85,7 +75,7 @@ class KittiObjectFrame:
         """(width, height) read from the PNG header, without decoding the image."""
         return png_size(self.image_path)
 
-    def calibration(self, robot_id: str = "r1") -> Calibration:
+    def calibration(self, robot_id: str = DEFAULT_ROBOT_ID) -> Calibration:
         return load_kitti_object_calib(self.calib_path, self.image_size(), robot_id=robot_id)
 
     def labels(self) -> list[KittiLabel]:
@@ -110,26 +100,6 @@ def read_velodyne(path: Path) -> np.ndarray:
     if size % 16:
         raise DatasetError(f"{path}: size {size} is not a multiple of 16 bytes (float32 ×4)")
     return np.fromfile(path, dtype="<f4").reshape(-1, 4)
-
-
-def read_image(path: Path) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise DatasetError(f"{path}: cannot decode image")
-    return img
-
-
-def png_size(path: Path) -> tuple[int, int]:
-    """(width, height) of a PNG from its IHDR chunk."""
-    try:
-        with path.open("rb") as f:
-            head = f.read(24)
-    except OSError as exc:
-        raise DatasetError(f"{path}: cannot read image: {exc.strerror}") from exc
-    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n":
-        img = read_image(path)
-        return img.shape[1], img.shape[0]
-    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
 
 def read_labels(path: Path) -> list[KittiLabel]:
@@ -362,7 +332,7 @@ class KittiRawDrive:
             out.append(RawFrame(index, float(stamps[index]), f))
         return out
 
-    def calibration(self, robot_id: str = "r1", camera: int = 2) -> Calibration:
+    def calibration(self, robot_id: str = DEFAULT_ROBOT_ID, camera: int = 2) -> Calibration:
         return load_kitti_raw_calib(self.date_dir, robot_id=robot_id, camera=camera)
 
     def t_velo_imu(self) -> np.ndarray:
@@ -394,9 +364,8 @@ def open_raw_drive(path: str | Path) -> KittiRawDrive:
 
 
 __all__ = [
-    "EVAL_CLASSES", "DatasetError", "eval_class", "KittiLabel", "KittiObjectFrame", "homogeneous",
-    "iter_object_frames",
-    "plane_in_velo", "read_image", "read_labels", "read_plane", "read_velodyne",
+    "EVAL_CLASSES", "eval_class", "KittiLabel", "KittiObjectFrame", "iter_object_frames",
+    "plane_in_velo", "read_labels", "read_plane", "read_velodyne",
     "KittiRawDrive", "OxtsPacket", "RawFrame", "open_raw_drive", "oxts_pose", "oxts_site_poses",
     "parse_timestamp", "read_oxts", "read_timestamps",
 ]

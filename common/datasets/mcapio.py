@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from common.codec import decode
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 from common.datasets.textlog import Bad
 from common.messages import Message
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, cast
 
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,8 +11,8 @@ from pathlib import Path
 from pydantic import Field
 
 from common.config import NodeSettings
-from common.datasets.kitti import DatasetError
-from common.geometry import CalibrationError, load_calibration
+from common.datasets import DatasetError
+from common.datasets.calib import CalibrationError, load_calibration
 from common.keys import InvalidKey
 from common.node import Node
 from common.playback.player import PlayOptions, ReplayError, replay

@@ -21,9 +21,9 @@ from typing import Any, Literal, Protocol, TextIO
 
 from common import keys
 from common.codec import DecodeError, decode, encode
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
+from common.datasets.calib import CalibrationError
 from common.datasets.textlog import Bad
-from common.geometry import CalibrationError
 from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
 from common.node import Node, Publisher
 from common.playback.calib import CalibrationServer

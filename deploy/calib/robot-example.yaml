@@ -1,4 +1,4 @@
-# sarbot robot calibration (load with common.geometry.load_calibration / --calib).
+# sarbot robot calibration (load with common.datasets.calib.load_calibration / --calib).
 #
 # A small tracked robot: a 640x480 USB camera, a 16-ring spinning LiDAR 12 cm above it and
 # 5 cm behind, a 2D LiDAR 30 cm below the camera, all facing forward. Frames (DESIGN §9):

@@ -16,8 +16,9 @@ import cv2
 import numpy as np
 
 from common import keys
+from common.datasets import DatasetError
 from common.datasets.images import IMAGE_SUFFIXES, JpegCache, encode_jpeg, list_images
-from common.datasets.kitti import DatasetError, open_raw_drive
+from common.datasets.kitti import open_raw_drive
 from common.datasets.textlog import Bad
 from common.messages import CompressedImage, Header
 from common.playback.timeline import Entry, Item, Recording, synthetic_times

@@ -33,9 +33,9 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from common.datasets import DatasetError
 from common.datasets.kitti import (
     EVAL_CLASSES,
-    DatasetError,
     KittiLabel,
     KittiObjectFrame,
     eval_class,

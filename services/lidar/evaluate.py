@@ -20,16 +20,17 @@ from pathlib import Path
 
 import numpy as np
 
+from common.datasets import DatasetError
+from common.datasets.calib import CalibrationError
 from common.datasets.kitti import (
     EVAL_CLASSES,
-    DatasetError,
     KittiLabel,
     KittiObjectFrame,
     eval_class,
     iter_object_frames,
     plane_in_velo,
 )
-from common.geometry import CalibrationError, project, transform
+from common.geometry import project, transform
 from services.lidar.ground import PlaneFit
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process

@@ -8,8 +8,8 @@ from functools import partial
 from pathlib import Path
 
 from common import keys
+from common.datasets import DatasetError
 from common.datasets.carmen import is_carmen
-from common.datasets.kitti import DatasetError
 from common.datasets.scans import Scan, iter_breezyslam, iter_scan_csv
 from common.datasets.textlog import Bad
 from common.messages import LaserScan

@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from common import keys
-from common.datasets.kitti import DatasetError, KittiRawDrive, open_raw_drive, read_velodyne
+from common.datasets import DatasetError
+from common.datasets.kitti import KittiRawDrive, open_raw_drive, read_velodyne
 from common.datasets.pcd import read_pcd
 from common.messages import Header, PointCloud
 from common.playback.timeline import Entry, Item, Recording, synthetic_times

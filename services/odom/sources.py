@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from common import keys
+from common.datasets import DatasetError
+from common.datasets.calib import CalibrationError
 from common.datasets.carmen import is_carmen
 from common.datasets.kitti import (
-    DatasetError,
     KittiRawDrive,
     OxtsPacket,
     RawFrame,
@@ -26,7 +27,7 @@ from common.datasets.kitti import (
     read_oxts,
 )
 from common.datasets.textlog import Bad
-from common.geometry import CalibrationError, invert
+from common.geometry import invert
 from common.messages import Odometry
 from common.playback.carmen import carmen_recording
 from common.playback.poses import PlanarSite, planar_odometry, pose_odometry

@@ -7,7 +7,7 @@ import json
 import sys
 
 from common.config import ConfigError
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 from common.datasets.mcapio import mcap_files, recording_info
 from services.record.info import info_dict, info_table
 from services.record.service import RecordSettings, run

@@ -11,7 +11,7 @@ from functools import partial
 from urllib.parse import parse_qs
 
 from common import keys
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
 from common.playback.timeline import Entry, Item, Recording, ready
 from services.sim.render import SimFrame, Simulator

@@ -22,12 +22,13 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
 from common import keys
+from common.datasets import DatasetError
+from common.datasets.calib import load_calibration
 from common.datasets.carmen import is_carmen
 from common.datasets.images import JpegCache
-from common.datasets.kitti import DatasetError, KittiRawDrive, iter_object_frames, open_raw_drive
+from common.datasets.kitti import KittiRawDrive, iter_object_frames, open_raw_drive
 from common.datasets.mcapio import iter_recording, mcap_files
 from common.datasets.textlog import Bad
-from common.geometry import load_calibration
 from common.messages import KINDS, Calibration
 from common.playback.carmen import carmen_recording
 from common.playback.timeline import Entry, Item, Recording, combine, ready, synthetic_times

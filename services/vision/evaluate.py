@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from common.datasets.kitti import DatasetError, KittiLabel, iter_object_frames
+from common.datasets import DatasetError
+from common.datasets.kitti import KittiLabel, iter_object_frames
 from common.messages import Detection
 
 #: Evaluated class → KITTI label types counted for it, and COCO labels that detect it.

@@ -533,9 +533,10 @@ class ServiceStats(Message):
     extra: dict[str, float] = Field(default_factory=dict)
 
 
-def kind_of(name: str) -> type[Message]:
-    """The message class called ``name``; raises KeyError listing the known kinds."""
-    try:
-        return KINDS[name]
-    except KeyError:
-        raise KeyError(f"unknown message kind {name!r}; known: {', '.join(sorted(KINDS))}") from None
+def kind_schema(cls: type[Message]) -> dict[str, Any]:
+    """The JSON Schema of a kind, tagged with its wire kind and version (``sarbot schema``, and
+    the schema a recording stores beside each channel)."""
+    s = cls.model_json_schema()
+    s["x-sarbot-kind"] = cls.KIND
+    s["x-sarbot-version"] = cls.VERSION
+    return s

@@ -20,8 +20,7 @@ from common.datasets.mcapio import (
     rotated_path,
 )
 from common.datasets.textlog import Bad
-from common.messages import Header, LaserScan, Odometry, PointCloud
-from services.cli.tools import kind_schema
+from common.messages import Header, LaserScan, Odometry, PointCloud, kind_schema
 
 
 def _messages(n: int) -> list[tuple[str, bytes, int]]:

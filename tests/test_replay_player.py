@@ -16,10 +16,9 @@ from common.datasets.images import JpegCache
 from common.datasets.kitti import read_velodyne
 from common.datasets.mcapio import McapWriter, iter_recording
 from common.datasets.textlog import Bad
-from common.messages import Calibration, CompressedImage, Header, Message, Odometry, PointCloud
+from common.messages import Calibration, CompressedImage, Header, Message, Odometry, PointCloud, kind_schema
 from common.playback.player import PlayOptions, Progress, ReplayError, Summary, play
 from common.playback.timeline import Item, Recording, drop_spikes, ready
-from services.cli.tools import kind_schema
 from services.replay.sources import Names, kitti_object_recording, open_recording
 
 SYNC = "kitti/raw/2011_09_26_drive_0001/2011_09_26/2011_09_26_drive_0001_sync"

@@ -16,7 +16,7 @@ import zenoh
 from common import keys
 from common.codec import DecodeError, decode, kind_from_encoding
 from common.config import ConfigError, NodeSettings
-from common.messages import KINDS, Message, ServiceStats
+from common.messages import KINDS, Message, ServiceStats, kind_schema
 from common.node import GetReply, iter_samples, open_session
 from common.node import get as zget
 
@@ -251,11 +251,3 @@ def schema(argv: list[str]) -> int:
         return 2
     print(json.dumps(out, indent=2))
     return 0
-
-
-def kind_schema(cls: type[Message]) -> dict[str, Any]:
-    """The JSON Schema of a kind, tagged with its wire kind and version."""
-    s = cls.model_json_schema()
-    s["x-sarbot-kind"] = cls.KIND
-    s["x-sarbot-version"] = cls.VERSION
-    return s

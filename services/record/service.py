@@ -14,8 +14,8 @@ from pydantic_settings import NoDecode
 
 from common.config import NodeSettings
 from common.datasets.mcapio import McapWriter, recording_info
+from common.messages import kind_schema
 from common.node import Node
-from services.cli.tools import kind_schema
 from services.record.info import info_table
 from services.record.recorder import Recorder
 

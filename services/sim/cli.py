@@ -19,6 +19,7 @@ import numpy as np
 
 from common import codec
 from common.keys import InvalidKey
+from common.messages import DEFAULT_ROBOT_ID
 from services.sim.render import SimFrame, Simulator
 from services.sim.scene import VARIANTS, SceneError, load_scene
 from services.sim.truth import FrameTruth, GroundTruth
@@ -34,7 +35,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, help="output folder (default out/sim/<scene>-<variant>)")
     p.add_argument("--frames", type=int, help="render only the first N frames")
     p.add_argument("--start", type=int, default=0, help="first frame index")
-    p.add_argument("--robot", default="r1", help="robot id in the headers (default r1)")
+    p.add_argument("--robot", default=DEFAULT_ROBOT_ID,
+                   help=f"robot id in the headers (default {DEFAULT_ROBOT_ID})")
     p.add_argument("--previews", type=int, default=0, metavar="K",
                    help="also write K evenly spaced camera frames and map.png")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

@@ -23,6 +23,7 @@ import numpy as np
 from common import keys
 from common.geometry import invert
 from common.messages import (
+    DEFAULT_ROBOT_ID,
     Calibration,
     CompressedImage,
     Header,
@@ -320,7 +321,7 @@ class SimFrame:
 class Simulator:
     """A scene ready to render: world, reachability, trajectory and sensors built once."""
 
-    def __init__(self, scene: Scene, robot_id: str = "r1") -> None:
+    def __init__(self, scene: Scene, robot_id: str = DEFAULT_ROBOT_ID) -> None:
         keys.check_id(robot_id)
         self.scene = scene
         self.robot_id = robot_id
@@ -363,10 +364,6 @@ class Simulator:
         t[:3, :3] = rotation(yaw)
         t[:3, 3] = (x, y, self.scene.sensors.lidar3d.height)
         return t
-
-    def index_at(self, seconds: float) -> int:
-        """Frame at ``seconds`` after the start (clamped to the recording)."""
-        return int(min(max(round(seconds * self.scene.rate_hz), 0), self.n_frames - 1))
 
     def calibration(self) -> Calibration:
         cam = self.camera
@@ -618,7 +615,7 @@ class Simulator:
                                   self.trajectory.duration, self.trajectory.length, frames)
 
 
-def iter_frames(scene: Scene, robot_id: str = "r1", start: int = 0,
+def iter_frames(scene: Scene, robot_id: str = DEFAULT_ROBOT_ID, start: int = 0,
                 stop: int | None = None) -> Iterator[SimFrame]:
     """Render ``scene`` frame by frame (``start``/``stop`` are frame indices)."""
     yield from Simulator(scene, robot_id).frames(start, stop)

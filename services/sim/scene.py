@@ -28,6 +28,8 @@ from pydantic import (
     model_validator,
 )
 
+from common.messages import ID_PATTERN
+
 #: Scene files shipped with the project.
 SCENES_DIR = Path(__file__).resolve().parents[2] / "deploy" / "scenes"
 
@@ -264,7 +266,7 @@ class Mount(_Model):
 class Camera(_Model):
     """Pinhole camera; intrinsics from ``fx, fy, cx, cy`` or else from ``hfov_deg``."""
 
-    name: str = Field(default="front", pattern=r"^[a-z0-9_-]+$")
+    name: str = Field(default="front", pattern=ID_PATTERN)
     width: int = Field(default=640, ge=16, le=8192)
     height: int = Field(default=480, ge=16, le=8192)
     hfov_deg: float = Field(default=90.0, gt=5, lt=170)
@@ -281,7 +283,7 @@ class Camera(_Model):
 class Lidar3D(_Model):
     """A low-cost spinning 3D LiDAR; ``base`` is its frame, ``height`` its mount above the floor."""
 
-    name: str = Field(default="top", pattern=r"^[a-z0-9_-]+$")
+    name: str = Field(default="top", pattern=ID_PATTERN)
     height: float = Field(default=0.55, gt=0.05, le=5)
     rings: int = Field(default=16, ge=1, le=256)
     vfov_deg: tuple[float, float] = (-15.0, 15.0)
@@ -303,7 +305,7 @@ class Lidar3D(_Model):
 class Lidar2D(_Model):
     """A 2D scanning LiDAR (RPLidar-A2-like by default: 360°, 0.15–12 m)."""
 
-    name: str = Field(default="front", pattern=r"^[a-z0-9_-]+$")
+    name: str = Field(default="front", pattern=ID_PATTERN)
     mount: Mount = Mount(position=(0.08, 0.0, -0.25))
     beams: int = Field(default=720, ge=2, le=100000)
     fov_deg: float = Field(default=360.0, gt=1, le=360)

@@ -23,9 +23,10 @@ from common import keys
 from common.codec import encode
 from common.config import NodeSettings
 from common.messages import Header, IngestAck, Report
+from common.net import free_port
 from common.node import GetReply, get, open_session
 from services.center.cli import main as query_cli
-from tests.conftest import Proc, endpoint, free_port, python, wait_for
+from tests.helpers import Proc, endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from tests.conftest import REPO
+from tests.helpers import REPO
 
 COMPOSE_FILE = REPO / "docker-compose.yml"
 ROBOT = {"robot-router", "replay", "lidar", "vision", "fusion", "uplink"}

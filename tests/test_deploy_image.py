@@ -8,7 +8,7 @@ import subprocess
 import sys
 import tomllib
 
-from tests.conftest import REPO
+from tests.helpers import REPO
 
 DOCKERFILE = REPO / "deploy" / "Dockerfile"
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import signal
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -12,20 +12,11 @@ import zenoh
 
 from common import keys
 from common.codec import decode
-from common.config import NodeSettings
 from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
-from common.node import get, open_session
-from tests.conftest import Proc, endpoint, python, wait_for
+from common.node import get
+from tests.helpers import Proc, endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture
-def session(router: Proc, router_port: int) -> Iterator[zenoh.Session]:
-    s = open_session(NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING"}))
-    assert s is not None
-    yield s
-    s.close()
 
 
 def test_drivers_publish_their_streams_and_the_configured_calibration(

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from common.datasets.kitti import iter_object_frames
-from tests.conftest import Proc, endpoint, free_port, wait_for
+from common.net import free_port
+from tests.helpers import Proc, endpoint, wait_for
 
 pytestmark = pytest.mark.slow
 SARBOT = [sys.executable, "-m", "services.cli.main"]

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 
 import pytest
 import zenoh
 
 from common import keys
 from common.codec import decode, encode, encoding_of
-from common.config import NodeSettings
 from common.messages import (
     Calibration,
     Clusters,
@@ -21,22 +19,14 @@ from common.messages import (
     Report,
     ServiceStats,
 )
-from common.node import get, open_session
-from tests.conftest import Proc, endpoint, python, wait_for
+from common.node import get
+from tests.helpers import endpoint, python, wait_for
 from tests.test_fusion_support import calibration, cluster, detections, image_box, person
 
 pytestmark = pytest.mark.slow
 
 CAL = calibration()
 PERSON = cluster(5.0, 0.5)
-
-
-@pytest.fixture
-def session(router: Proc, router_port: int) -> Iterator[zenoh.Session]:
-    s = open_session(NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING"}))
-    assert s is not None
-    yield s
-    s.close()
 
 
 def put(session: zenoh.Session, key: str, msg: Message) -> None:

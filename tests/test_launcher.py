@@ -9,7 +9,7 @@ from pathlib import Path
 
 from services.launcher.cli import UpSettings, plan
 from services.launcher.supervisor import Spec, Supervisor
-from tests.conftest import wait_for
+from tests.helpers import wait_for
 
 CRASHER = [sys.executable, "-c", "import time; print('up', flush=True); time.sleep(0.2); raise SystemExit(3)"]
 SLEEPER = [sys.executable, "-c", "import time; print('sleeping', flush=True); time.sleep(60)"]

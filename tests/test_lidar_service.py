@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -12,7 +11,6 @@ import zenoh
 
 from common import keys
 from common.codec import decode, encode, encoding_of
-from common.config import NodeSettings
 from common.messages import (
     Clusters,
     Header,
@@ -21,22 +19,13 @@ from common.messages import (
     ServiceStats,
     TraversabilityGrid,
 )
-from common.node import get, open_session
+from common.node import get
 from services.lidar.synthetic import Box, Scene, scan
-from tests.conftest import Proc, endpoint, python, wait_for
+from tests.helpers import endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
 
 SCENE = Scene(floor_z=-0.5, boxes=[Box((6.0, -1.0, -0.5), (7.0, 0.0, 0.8))])
-
-
-@pytest.fixture
-def session(router: Proc, router_port: int) -> Iterator[zenoh.Session]:
-    settings = NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING"})
-    s = open_session(settings)
-    assert s is not None
-    yield s
-    s.close()
 
 
 class Inbox:

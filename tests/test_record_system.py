@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 
 from common.datasets.mcapio import Recorded, iter_recording, mcap_files
 from services.record.cli import info
-from tests.conftest import Proc, endpoint, python
+from tests.helpers import Proc, endpoint, python
 
 pytestmark = pytest.mark.slow
 

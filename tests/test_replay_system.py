@@ -6,7 +6,7 @@ import json
 import signal
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -16,10 +16,10 @@ from common import keys
 from common.codec import decode
 from common.config import NodeSettings
 from common.messages import Calibration, Message
-from common.node import Node, get, open_session
+from common.node import Node, get
 from common.playback.player import PlayOptions, replay
 from services.replay.sources import open_recording
-from tests.conftest import Proc, endpoint, python, wait_for
+from tests.helpers import Proc, endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -40,14 +40,6 @@ class Tap:
     def count(self) -> int:
         with self._lock:
             return len(self.items)
-
-
-@pytest.fixture
-def session(router: Proc, router_port: int) -> Iterator[zenoh.Session]:
-    s = open_session(NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING"}))
-    assert s is not None
-    yield s
-    s.close()
 
 
 def replay_cli(port: int, *args: str) -> list[str]:

@@ -11,8 +11,9 @@ import zenoh
 from common.codec import decode, encode
 from common.config import NodeSettings
 from common.messages import Header, PointCloud
+from common.net import free_port
 from common.node import open_session
-from tests.conftest import REPO, endpoint, free_port, python, wait_for
+from tests.helpers import REPO, endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
 CONFIG = REPO / "deploy" / "zenoh" / "router.json5"

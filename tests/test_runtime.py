@@ -8,7 +8,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -19,7 +19,7 @@ from common.codec import decode, encode, encoding_of
 from common.config import NodeSettings
 from common.messages import Header, Odometry, PointCloud, ServiceStats
 from common.node import get, open_session
-from tests.conftest import Proc, endpoint, python, wait_for
+from tests.helpers import Proc, endpoint, python, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -29,14 +29,6 @@ OUT_KEY = "sar/r1/test/relay/points"
 
 def relay_args(port: int, *extra: str) -> list[str]:
     return python("tests.procs.relay", "--connect", endpoint(port), *extra)
-
-
-@pytest.fixture
-def session(router: Proc, router_port: int) -> Iterator[zenoh.Session]:
-    s = open_session(NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING"}))
-    assert s is not None
-    yield s
-    s.close()
 
 
 def cloud(seq: int, n: int = 64) -> PointCloud:

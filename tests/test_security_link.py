@@ -28,9 +28,10 @@ from common import keys
 from common.codec import decode, encode
 from common.config import NodeSettings
 from common.messages import Header, Report, ServiceStats
+from common.net import free_port
 from common.node import open_session
 from services.cli import certs
-from tests.conftest import REPO, Proc, free_port, python, wait_for
+from tests.helpers import REPO, Proc, python, wait_for
 
 pytestmark = pytest.mark.slow
 ROBOTS = ["r1", "r2"]

@@ -13,8 +13,9 @@ from pathlib import Path
 
 import pytest
 
+from common.net import free_port
 from services.uplink.cli import main as outbox_cli
-from tests.conftest import Proc, endpoint, free_port, wait_for
+from tests.helpers import Proc, endpoint, wait_for
 from tests.test_center_system import (
     report_stream,
     start_center,

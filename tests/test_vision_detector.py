@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -12,7 +11,6 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from common.data import data_root
-from services.vision import models
 from services.vision.detector import (
     Detector,
     DetectorConfig,
@@ -24,8 +22,8 @@ from services.vision.detector import (
     role_for,
     tile_windows,
 )
+from tests.helpers import CI, installed_model
 
-CI = os.environ.get("CI", "").lower() == "true"
 NAMES = {0: "person", 1: "car", 2: "door"}
 
 
@@ -166,15 +164,6 @@ def test_tiles_cover_wide_frames() -> None:
     assert tile_windows(416, 416) == [(0, 0, 416, 416)]
 
 
-def installed() -> Path:
-    try:
-        return models.model_path()
-    except models.ModelError as exc:
-        if CI:
-            raise
-        pytest.skip(f"model not installed ({exc})")
-
-
 def real_image(*parts: str) -> np.ndarray:
     path = data_root().joinpath(*parts)
     if not path.exists():
@@ -187,7 +176,7 @@ def real_image(*parts: str) -> np.ndarray:
 
 
 def test_yolov3_tiny_finds_the_people_on_real_photos() -> None:
-    det = Detector(installed())
+    det = Detector(installed_model())
     bus = det.detect(real_image("images", "people", "bus.jpg"))
     victims = [d for d in bus if d.role == "victim"]
     assert len(victims) >= 3
@@ -203,7 +192,7 @@ def test_yolov3_tiny_finds_the_people_on_real_photos() -> None:
 def test_kitti_pedestrian_is_found() -> None:
     from services.vision.evaluate import iou_matrix
 
-    det = Detector(installed())
+    det = Detector(installed_model())
     img = real_image("kitti", "object", "image_2", "000000.png")
     people = [d for d in det.detect(img) if d.role == "victim"]
     label = np.array([[712.40, 143.00, 810.73, 307.92]])  # label_2/000000.txt

@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import pytest
 
 from common.datasets.kitti import KittiLabel
 from common.messages import Detection
-from services.vision import models
 from services.vision.evaluate import ClassScore, main, score_frame
-
-CI = os.environ.get("CI", "").lower() == "true"
+from tests.helpers import installed_model
 
 
 def label(kind: str, box: tuple[float, float, float, float], occluded: int = 0) -> KittiLabel:
@@ -59,12 +56,7 @@ def test_cyclists_count_as_persons_and_misses_are_listed() -> None:
 def test_eval_vision_on_kitti_meets_the_car_target(
     data: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    try:
-        models.model_path()
-    except models.ModelError as exc:
-        if CI:
-            raise
-        pytest.skip(f"model not installed ({exc})")
+    installed_model()
     assert main([str(data / "kitti" / "object"), "--json", "--threads", "2"]) == 0
     result = json.loads(capsys.readouterr().out)
     car, ped = result["classes"]["Car"], result["classes"]["Pedestrian"]

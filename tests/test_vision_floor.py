@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import pytest
@@ -21,8 +19,8 @@ from services.vision.floor import (
     lidar_floor_mask,
     score_floor,
 )
+from tests.helpers import CI
 
-CI = os.environ.get("CI", "").lower() == "true"
 W, H = 640, 480
 FLOOR = (70, 100, 140)  # BGR, a brown floor
 

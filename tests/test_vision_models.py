@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -15,18 +14,7 @@ from common.data import data_root
 from services.vision import models
 from services.vision.darknet import DarknetError, convert, parse_cfg
 from services.vision.detector import decode_darknet
-
-CI = os.environ.get("CI", "").lower() == "true"
-
-
-def installed_model() -> Path:
-    """The installed ONNX model; skip (or fail under CI) when it is not installed."""
-    try:
-        return models.model_path()
-    except models.ModelError as exc:
-        if CI:
-            raise
-        pytest.skip(f"model not installed ({exc})")
+from tests.helpers import CI, installed_model
 
 
 def people_images() -> list[Path]:

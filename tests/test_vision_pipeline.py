@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
@@ -11,22 +10,15 @@ import pytest
 
 from common.datasets.kitti import iter_object_frames, plane_in_velo
 from common.messages import Clusters, CompressedImage, Header, Plane, PointCloud
-from services.vision import models
 from services.vision.detector import Detector
 from services.vision.frames import ImageError
 from services.vision.service import Vision, VisionSettings, detector_config, overlay
-
-CI = os.environ.get("CI", "").lower() == "true"
+from tests.helpers import installed_model
 
 
 @pytest.fixture
 def vision() -> Vision:
-    try:
-        path = models.model_path()
-    except models.ModelError as exc:
-        if CI:
-            raise
-        pytest.skip(f"model not installed ({exc})")
+    path = installed_model()
     settings = VisionSettings.build({"threads": 1})
     return Vision(settings, Detector(path, detector_config(settings)))
 

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import threading
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -15,7 +13,6 @@ import zenoh
 
 from common import keys
 from common.codec import decode, encode, encoding_of
-from common.config import NodeSettings
 from common.datasets.kitti import iter_object_frames
 from common.messages import (
     CompressedImage,
@@ -24,20 +21,10 @@ from common.messages import (
     Header,
     ServiceStats,
 )
-from common.node import get, open_session, reply_with
-from services.vision import models
-from tests.conftest import Proc, endpoint, python, wait_for
+from common.node import get, reply_with
+from tests.helpers import endpoint, installed_model, python, wait_for
 
 pytestmark = pytest.mark.slow
-CI = os.environ.get("CI", "").lower() == "true"
-
-
-@pytest.fixture
-def session(router: Proc, router_port: int) -> Iterator[zenoh.Session]:
-    s = open_session(NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING"}))
-    assert s is not None
-    yield s
-    s.close()
 
 
 class Collect:
@@ -70,12 +57,7 @@ def put_image(session: zenoh.Session, data: bytes, w: int, h: int, stamp: float)
 def test_service_publishes_detections_floor_and_overlay(
     procs, router_port: int, session: zenoh.Session, data: Path
 ) -> None:
-    try:
-        models.model_path()
-    except models.ModelError as exc:
-        if CI:
-            raise
-        pytest.skip(f"model not installed ({exc})")
+    installed_model()
     frame = next(iter_object_frames(data / "kitti" / "object"))
     calib = frame.calibration()
     served = threading.Event()

@@ -20,14 +20,14 @@ from pathlib import Path
 
 import numpy as np
 
+from common.datasets import DatasetError
+from common.datasets.calib import CalibrationError
 from common.datasets.kitti import (
     EVAL_CLASSES,
-    DatasetError,
     KittiObjectFrame,
     iter_object_frames,
     plane_in_velo,
 )
-from common.geometry import CalibrationError
 from evaluation.kitti import Target, targets
 from services.lidar.ground import PlaneFit
 from services.lidar.params import LidarParams

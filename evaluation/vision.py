@@ -19,7 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from common.datasets.kitti import DatasetError, KittiLabel, iter_object_frames
+from common.datasets import DatasetError
+from common.datasets.kitti import KittiLabel, iter_object_frames
 from common.geometry import iou_matrix
 from common.messages import Detection
 from evaluation.kitti import GT_TYPES, coverage_matrix, split_labels

@@ -10,7 +10,7 @@ import pytest
 from mcap.reader import make_reader
 
 from common.codec import DecodeError, encode
-from common.datasets.kitti import DatasetError
+from common.datasets import DatasetError
 from common.datasets.mcapio import (
     McapWriter,
     iter_recording,
@@ -20,8 +20,7 @@ from common.datasets.mcapio import (
     rotated_path,
 )
 from common.datasets.textlog import Bad
-from common.messages import Header, LaserScan, Odometry, PointCloud
-from services.cli.tools import kind_schema
+from common.messages import Header, LaserScan, Odometry, PointCloud, kind_schema
 
 
 def _messages(n: int) -> list[tuple[str, bytes, int]]:

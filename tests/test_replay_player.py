@@ -16,11 +16,10 @@ from common.datasets.images import JpegCache
 from common.datasets.kitti import read_velodyne
 from common.datasets.mcapio import McapWriter, iter_recording
 from common.datasets.textlog import Bad
-from common.messages import Calibration, CompressedImage, Header, Message, Odometry, PointCloud
-from services.cli.tools import kind_schema
-from services.replay.player import PlayOptions, Progress, ReplayError, Summary, play
+from common.messages import Calibration, CompressedImage, Header, Message, Odometry, PointCloud, kind_schema
+from common.playback.player import PlayOptions, Progress, ReplayError, Summary, play
+from common.playback.timeline import Item, Recording, drop_spikes, ready
 from services.replay.sources import Names, kitti_object_recording, open_recording
-from services.replay.timeline import Item, Recording, drop_spikes, ready
 
 SYNC = "kitti/raw/2011_09_26_drive_0001/2011_09_26/2011_09_26_drive_0001_sync"
 
@@ -264,7 +263,7 @@ def test_kitti_raw_drive_streams_merged_by_time_with_the_drive_calibration(tmp_p
 
 
 def test_unknown_sources_are_clear_errors(tmp_path: Path) -> None:
-    from common.datasets.kitti import DatasetError
+    from common.datasets import DatasetError
 
     with pytest.raises(DatasetError, match="no such file or folder"):
         open_recording(str(tmp_path / "missing"), "r1")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import pytest
@@ -20,8 +18,8 @@ from services.vision.floor import (
     free_ahead,
     lidar_floor_mask,
 )
+from tests.helpers import CI
 
-CI = os.environ.get("CI", "").lower() == "true"
 W, H = 640, 480
 FLOOR = (70, 100, 140)  # BGR, a brown floor
 

@@ -15,12 +15,12 @@ from typing import Literal, TextIO
 from pydantic import Field
 
 from common.config import NodeSettings
+from common.datasets import DatasetError
+from common.datasets.calib import CalibrationError, load_calibration
 from common.datasets.images import JpegCache
-from common.datasets.kitti import DatasetError
-from common.geometry import CalibrationError, load_calibration
 from common.keys import InvalidKey
 from common.node import Node
-from services.replay.player import PlayOptions, ReplayError, Summary, replay
+from common.playback.player import PlayOptions, ReplayError, Summary, replay
 from services.replay.sources import Names, is_mcap, open_recording
 
 

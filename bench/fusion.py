@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common import keys  # noqa: E402
 from common.geometry import project  # noqa: E402
 from common.messages import (  # noqa: E402
+    DEFAULT_ROBOT_ID,
     Calibration,
     Cluster,
     Clusters,
@@ -136,7 +137,7 @@ def ms(f: Callable[P, T], *args: P.args, **kwargs: P.kwargs) -> tuple[float, T]:
 def step_bench() -> dict[str, object]:
     rng = np.random.default_rng(0)
     cal = calibration()
-    fusion = Fusion("r1", None, cal)
+    fusion = Fusion(DEFAULT_ROBOT_ID, None, cal)
     base = scene(rng)
     step, assoc_ms, base_ms = [], [], []
     ok_ours = ok_base = 0
@@ -213,7 +214,7 @@ def e2e(seconds: float = 25.0, warmup: float = 8.0, extra: dict[str, list[str]] 
                 late.append((time.time() - msg.header.stamp) * 1e3)
                 states[msg.camera_state] = states.get(msg.camera_state, 0) + 1
 
-        sub = session.declare_subscriber(keys.fused_objects("r1"), on)
+        sub = session.declare_subscriber(keys.fused_objects(DEFAULT_ROBOT_ID), on)
         time.sleep(3.0)  # the services load their models and subscribe
         procs.append(subprocess.Popen(
             [*py, "services.replay", "--source", str(data_root() / "kitti" / "object"), "--loop",

@@ -183,7 +183,7 @@ class Header(Model):
     stamp: float = Field(description="sensor time, float seconds (UNIX epoch where known)")
     frame_id: str = Field(default="base", max_length=64)
     seq: int = Field(default=0, ge=0)
-    robot_id: str = Field(default="r1", pattern=ID_PATTERN, max_length=64)
+    robot_id: str = Field(default=DEFAULT_ROBOT_ID, pattern=ID_PATTERN, max_length=64)
 
 
 class Message(Model):

@@ -41,7 +41,16 @@ from common.datasets.kitti import (
     plane_in_velo,
 )
 from common.geometry import iou_matrix
-from common.messages import Calibration, Clusters, Detection, Detections, FusedObject, Header, Plane
+from common.messages import (
+    DEFAULT_ROBOT_ID,
+    Calibration,
+    Clusters,
+    Detection,
+    Detections,
+    FusedObject,
+    Header,
+    Plane,
+)
 from evaluation.kitti import Target, targets
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
@@ -193,7 +202,7 @@ def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
             "camera+lidar": (fi.clusters.model_copy(update={"hazards": []}), fi.detections),
         }
         for modality, (clusters, dets) in runs.items():
-            fusion = Fusion("r1", params, fi.calib)
+            fusion = Fusion(DEFAULT_ROBOT_ID, params, fi.calib)
             result = fusion.fuse(clusters, dets)
             assert result.objects is not None
             preds = predictions(result.objects.objects, fi.detections.detections)

@@ -49,7 +49,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from common.geometry import iou_matrix, transform
-from common.messages import Calibration, Clusters, FusedObject, Plane
+from common.messages import DEFAULT_ROBOT_ID, Calibration, Clusters, FusedObject, Plane
 from services.fusion.core import Fusion
 from services.fusion.openings import Beams, door_state, prepare, wall_gaps
 from services.fusion.params import FusionParams
@@ -181,7 +181,7 @@ class ScenarioRun:
         self.params = params
         self.criteria = criteria
         self.floor = Plane(normal=(0.0, 0.0, 1.0), d=floor_depth)
-        self.fusions = {m: Fusion("r1", params, calib, run_id="eval") for m in
+        self.fusions = {m: Fusion(DEFAULT_ROBOT_ID, params, calib, run_id="eval") for m in
                         ("camera", "camera+2D LiDAR", "3D LiDAR", "camera+3D LiDAR")}
         self.t_base_l2d = np.linalg.inv(calib.T_cam_lidar3d) @ calib.T_cam_lidar2d
         self.tallies = {m: {k: Tally() for k in CATEGORIES} for m in MODALITIES}

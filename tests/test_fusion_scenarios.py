@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evaluation.scenarios import MODALITIES, Criteria, run, summary, table
 from services.fusion.openings import prepare
 from services.fusion.params import FusionParams
 from services.fusion.scan2d import locate_box, scan_objects
-from services.fusion.scenarios import MODALITIES, Criteria, run, summary, table
 from services.vision.detector import Detector
 from tests.test_fusion_openings import corridor_wall
 from tests.test_fusion_support import calibration, door_box, ray_scan
@@ -36,10 +36,10 @@ def test_locate_box_takes_the_nearest_returns_in_the_box() -> None:
 @pytest.fixture(scope="module")
 def detector() -> Detector:
     from services.vision.models import ModelError, model_path
-    from services.vision.service import VisionSettings, detector_config
+    from services.vision.params import VisionParams
 
     try:
-        return Detector(model_path(), detector_config(VisionSettings.build({})))
+        return Detector(model_path(), VisionParams().detector_config())
     except ModelError as exc:
         pytest.skip(str(exc))
 

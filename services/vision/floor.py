@@ -32,49 +32,77 @@
 
 from __future__ import annotations
 
-import time
-from collections.abc import Iterable, Sequence
+import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import Annotated, Any
 
 import cv2
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic_settings import NoDecode
 
 from common.geometry import project
 from common.messages import Box2D, Calibration, FloorAssessment, FloorObstacle, Header
 
 
-@dataclass(frozen=True)
-class FloorConfig:
-    """Floor segmentation, shape and obstacle settings (image sizes in working pixels)."""
+class FloorConfig(BaseModel):
+    """Floor segmentation, shape and obstacle settings (image sizes in working pixels).
 
-    work_width: int = 320
-    seed_height: float = 0.08  # bottom share of the frame that seeds the floor
-    seed_width: float = 0.3  # central share of the frame's width that seeds the floor
-    color_distance: float = 3.5  # Mahalanobis distance (r, g chromaticity) still counted as floor
-    chroma_noise: float = 0.008  # added to the seed's chromaticity spread (JPEG, sensor noise)
-    intensity_range: tuple[float, float] = (0.2, 3.0)  # of the seed's median intensity
-    max_range_m: float = 15.0  # floor prior: floor points at most this far from the camera
-    min_floor_fraction: float = 0.02
-    min_height_fraction: float = 0.2  # of the frame's height
-    max_taper: float = 0.5  # top-band width / bottom-band width of an accessible floor
-    robot_width_m: float = 0.5  # the strip ahead that must be floor (with a floor plane)
-    ahead_m: float = 2.0  # how far the robot must be able to drive straight on
-    open_kernel: int = 5  # the paper's opening, then closing, of the obstacle evidence
-    close_kernel: int = 5
-    min_segment: float = 8.0  # px, LSD segments kept
-    min_obstacle_fraction: float = 0.001  # of the frame's area
-    min_seed: int = 8  # px of a non-floor blob inside the expected floor
-    min_contact: int = 3  # columns in which it stands right above floor pixels
-    min_wall_support: int = 12  # floor boundary pixels along a wall's base line
-    min_wall_length: float = 30.0  # px that they span
-    wall_tolerance: float = 1.5  # px from that line
-    wall_spread: float = 0.02  # rad: lines this close to the outermost are the same wall
-    wall_gap: float = 4.0  # px: a gap along the line longer than this ends a stretch
-    wall_piece: float = 3.0  # px: shorter stretches only cross the line
-    wall_from_vanishing: float = 20.0  # px: nearer the vanishing point, every line fits
-    lidar_ground_tolerance: float = 0.15  # m from the ground plane
-    lidar_point_radius: int = 4
+    A frozen model, so each field is also a setting of the vision service (``--max-taper``).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    work_width: int = Field(default=320, description="the floor is assessed at this width, px")
+    seed_height: float = Field(default=0.08, description="bottom share of the frame that seeds the floor")
+    seed_width: float = Field(
+        default=0.3, description="central share of the frame's width that seeds the floor")
+    color_distance: float = Field(
+        default=3.5, description="Mahalanobis distance (r, g chromaticity) still counted as floor")
+    chroma_noise: float = Field(
+        default=0.008, description="added to the seed's chromaticity spread (JPEG, sensor noise)")
+    intensity_range: Annotated[tuple[float, float], NoDecode] = Field(
+        default=(0.2, 3.0), description="floor intensity, of the seed's median (low,high)")
+    max_range_m: float = Field(
+        default=15.0, description="floor prior: floor points at most this far from the camera, m")
+    min_floor_fraction: float = Field(default=0.02, description="of the frame, for any floor")
+    min_height_fraction: float = Field(default=0.2, description="of the frame's height, for a floor")
+    max_taper: float = Field(
+        default=0.5, description="top-band width / bottom-band width of an accessible floor")
+    robot_width_m: float = Field(
+        default=0.5, description="the strip ahead that must be floor (with a floor plane), m")
+    ahead_m: float = Field(default=2.0, description="how far the robot must be able to drive on, m")
+    open_kernel: int = Field(default=5, description="the opening of the obstacle evidence, px")
+    close_kernel: int = Field(default=5, description="then its closing, px")
+    min_segment: float = Field(default=8.0, description="LSD segments kept, px")
+    min_obstacle_fraction: float = Field(default=0.001, description="of the frame's area")
+    min_seed: int = Field(default=8, description="px of a non-floor blob inside the expected floor")
+    min_contact: int = Field(
+        default=3, description="columns in which an obstacle stands right above floor pixels")
+    min_wall_support: int = Field(
+        default=12, description="floor boundary pixels along a wall's base line")
+    min_wall_length: float = Field(default=30.0, description="px that they span")
+    wall_tolerance: float = Field(default=1.5, description="px from that line")
+    wall_spread: float = Field(
+        default=0.02, description="rad: lines this close to the outermost are the same wall")
+    wall_gap: float = Field(
+        default=4.0, description="px: a gap along the line longer than this ends a stretch")
+    wall_piece: float = Field(default=3.0, description="px: shorter stretches only cross the line")
+    wall_from_vanishing: float = Field(
+        default=20.0, description="px: nearer the vanishing point, every line fits")
+    lidar_ground_tolerance: float = Field(
+        default=0.15, description="LiDAR floor points: at most this far from the ground plane, m")
+    lidar_point_radius: int = Field(default=4, description="LiDAR floor points grow this far, px")
+
+    @field_validator("intensity_range", mode="before")
+    @classmethod
+    def _pair(cls, v: Any) -> Any:
+        """A flag or variable gives the pair as ``low,high`` (or JSON)."""
+        if isinstance(v, str):
+            return json.loads(v) if v.lstrip().startswith("[") else v.split(",")
+        return v
 
 
 @dataclass(frozen=True)
@@ -671,114 +699,3 @@ def _polygon(mask: np.ndarray) -> np.ndarray:
     biggest = max(contours, key=cv2.contourArea)
     approx = cv2.approxPolyDP(biggest, 0.015 * cv2.arcLength(biggest, True), True)
     return approx.reshape(-1, 2).astype(np.float64)
-
-
-# --- scoring against ground truth ------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FloorTruth:
-    """Ground truth of one frame.
-
-    ``obstacles`` are the scored ones (visible, standing on the floor in view), with their
-    ``heights`` (m, None where the top is out of view); a detection on something in
-    ``ignore`` (too small, not on the floor, a person) is neither found nor false.
-    ``floor`` is the frame's floor pixels (H×W bool) when known.
-    """
-
-    accessible: bool
-    obstacles: Sequence[Box2D] = ()
-    heights: Sequence[float | None] = ()
-    ignore: Sequence[Box2D] = ()
-    floor: np.ndarray | None = None
-
-
-@dataclass
-class FloorScore:
-    frames: int = 0
-    correct: int = 0
-    obstacles: int = 0
-    found: int = 0
-    reported: int = 0
-    false: int = 0
-    ignored: int = 0
-    ious: list[float] = field(default_factory=list)
-    height_errors: list[float] = field(default_factory=list)  # m, |found − true|
-    ms: list[float] = field(default_factory=list)  # assess_floor per frame
-
-    @property
-    def accuracy(self) -> float:
-        return self.correct / self.frames if self.frames else 1.0
-
-    @property
-    def obstacle_recall(self) -> float:
-        return self.found / self.obstacles if self.obstacles else 1.0
-
-    @property
-    def obstacle_precision(self) -> float:
-        counted = self.reported - self.ignored
-        return (counted - self.false) / counted if counted else 1.0
-
-
-def _iou(a: Sequence[float], b: Sequence[float]) -> float:
-    inter = _intersection(a, b)
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
-
-
-def _intersection(a: Sequence[float], b: Sequence[float]) -> float:
-    iw = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    ih = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    return iw * ih
-
-
-def _mask_iou(pred: np.ndarray, truth: np.ndarray) -> float:
-    pred = cv2.resize(pred.astype(np.uint8), (truth.shape[1], truth.shape[0]),
-                      interpolation=cv2.INTER_NEAREST).astype(bool)
-    union = np.logical_or(pred, truth).sum()
-    return float(np.logical_and(pred, truth).sum() / union) if union else 1.0
-
-
-def score_floor(
-    samples: Iterable[tuple[np.ndarray, FloorTruth]], config: FloorConfig | None = None,
-    iou: float = 0.3, plane: FloorPlane | None = None,
-) -> FloorScore:
-    """Accessibility accuracy, floor IoU, and obstacle recall/precision (box IoU ≥ ``iou``,
-    greedy one-to-one) on frames whose truth is accessible (obstacles are only looked for
-    on accessible floors), with the height error of the found ones."""
-    score = FloorScore()
-    for image, truth in samples:
-        t0 = time.perf_counter()
-        result = assess_floor(image, config=config, plane=plane)
-        score.ms.append((time.perf_counter() - t0) * 1e3)
-        score.frames += 1
-        score.correct += result.accessible == truth.accessible
-        if truth.floor is not None:
-            score.ious.append(_mask_iou(result.mask > 0, truth.floor))
-        if not truth.accessible:
-            continue
-        score.obstacles += len(truth.obstacles)
-        score.reported += len(result.obstacles)
-        pairs = sorted(((_iou(o.box, t), i, j) for i, o in enumerate(result.obstacles)
-                        for j, t in enumerate(truth.obstacles)), reverse=True)
-        matched: dict[int, int] = {}
-        for overlap, i, j in pairs:
-            if overlap >= iou and i not in matched and j not in matched.values():
-                matched[i] = j
-        score.found += len(matched)
-        for i, obs in enumerate(result.obstacles):
-            if i in matched:
-                j = matched[i]
-                true_h = truth.heights[j] if j < len(truth.heights) else None
-                if true_h is not None and obs.height_m is not None:
-                    score.height_errors.append(abs(obs.height_m - true_h))
-            elif any(_iou(obs.box, b) >= iou or _intersection(obs.box, b) >= 0.5 * _area(obs.box)
-                     for b in truth.ignore):
-                score.ignored += 1
-            else:
-                score.false += 1
-    return score
-
-
-def _area(box: Sequence[float]) -> float:
-    return max(0.0, box[2] - box[0]) * max(0.0, box[3] - box[1])

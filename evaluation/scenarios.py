@@ -48,9 +48,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from common.geometry import transform
-from common.messages import Calibration, Clusters, FusedObject, Plane
-from services.fusion.associate import iou_matrix
+from common.geometry import iou_matrix, transform
+from common.messages import DEFAULT_ROBOT_ID, Calibration, Clusters, FusedObject, Plane
 from services.fusion.core import Fusion
 from services.fusion.openings import Beams, door_state, prepare, wall_gaps
 from services.fusion.params import FusionParams
@@ -182,7 +181,7 @@ class ScenarioRun:
         self.params = params
         self.criteria = criteria
         self.floor = Plane(normal=(0.0, 0.0, 1.0), d=floor_depth)
-        self.fusions = {m: Fusion("r1", params, calib, run_id="eval") for m in
+        self.fusions = {m: Fusion(DEFAULT_ROBOT_ID, params, calib, run_id="eval") for m in
                         ("camera", "camera+2D LiDAR", "3D LiDAR", "camera+3D LiDAR")}
         self.t_base_l2d = np.linalg.inv(calib.T_cam_lidar3d) @ calib.T_cam_lidar2d
         self.tallies = {m: {k: Tally() for k in CATEGORIES} for m in MODALITIES}
@@ -293,12 +292,13 @@ def run(name: str, stride: int, max_frames: int | None, params: FusionParams, cr
     from services.lidar.pipeline import process, to_messages
     from services.sim.render import Simulator
     from services.sim.scene import scenario
-    from services.vision.service import Vision, VisionSettings
+    from services.vision.params import VisionParams
+    from services.vision.pipeline import Vision
 
     scene = scenario(name)
     sim = Simulator(scene)
     calib = sim.calibration()
-    vision = Vision(VisionSettings.build({}), detector)
+    vision = Vision(VisionParams(), detector)
     vision.calibration = calib
     lidar_params = LidarParams()
     jambs = {d.id: d.jambs for d in sim.ground_truth().doors}
@@ -357,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.sim.scene import SCENARIOS
     from services.vision.detector import Detector
     from services.vision.models import ModelError, model_path
-    from services.vision.service import VisionSettings, detector_config
+    from services.vision.params import VisionParams
 
     parser = argparse.ArgumentParser(prog="sarbot eval scenarios", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -368,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stride < 1:
         parser.error("--stride must be ≥ 1")
     try:
-        detector = Detector(model_path(), detector_config(VisionSettings.build({})))
+        detector = Detector(model_path(), VisionParams().detector_config())
     except ModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

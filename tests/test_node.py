@@ -28,7 +28,7 @@ from common.messages import (
     TraversabilityGrid,
 )
 from common.node import Incoming, IncomingQuery, Metrics, Node, QueryError
-from tests.conftest import wait_for
+from tests.helpers import wait_for
 
 
 @pytest.fixture

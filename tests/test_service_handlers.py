@@ -16,7 +16,7 @@ from common.messages import Clusters, FusedObjects, Header, Message, PointCloud,
 from common.node import Node
 from services.fusion import service as fusion_service
 from services.lidar import service as lidar_service
-from tests.conftest import wait_for
+from tests.helpers import wait_for
 from tests.test_fusion_support import calibration, cluster
 
 

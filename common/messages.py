@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from pydantic_core import PydanticCustomError, core_schema
 
 #: Largest array a message may carry (elements), so an absurd shape is refused before
@@ -467,6 +467,29 @@ class Openings(Message):
 
 ReportKind = Literal["victim", "obstacle", "inaccessible", "opening", "hazard"]
 REPORT_KINDS: tuple[str, ...] = ("victim", "obstacle", "inaccessible", "opening", "hazard")
+VictimState = Literal["candidate", "confirmed", "withdrawn"]
+VICTIM_STATES: tuple[str, ...] = ("candidate", "confirmed", "withdrawn")
+#: Largest victim picture a report may carry (a crop around the person, not a frame).
+MAX_VICTIM_IMAGE = 30 * 1024
+
+
+class VictimEvidence(Model):
+    """What a victim report rests on, so a commander can judge it before sending rescuers."""
+
+    sources: list[Source] = Field(default_factory=list, description="sensors that saw it as a person")
+    sightings: int = Field(default=0, ge=0, description="scans that saw the track")
+    person_sightings: int = Field(default=0, ge=0, description="scans that saw it as a person")
+    camera_agreements: int = Field(
+        default=0, ge=0, description="scans where a person box and a LiDAR cluster agreed")
+    contradictions: int = Field(
+        default=0, ge=0,
+        description="scans that saw something else there, or a clear camera view without a person")
+    viewpoints: int = Field(default=0, ge=0, description="distinct robot positions it was seen from")
+    shape: str = Field(default="", description="the LiDAR shape class last seen (person, person_lying)")
+    detector_label: str | None = None
+    detector_score: float | None = Field(default=None, ge=0, le=1)
+    nearest_m: float | None = Field(default=None, ge=0, description="closest distance it was seen from")
+    image_score: float = Field(default=0.0, ge=0, description="how good the picture is (bigger is better)")
 
 
 class Report(Message):
@@ -485,6 +508,18 @@ class Report(Message):
     description: str = Field(default="", max_length=4096)
     image: bytes | None = Field(default=None, max_length=16 * 1024 * 1024)
     details: dict[str, float | int | str | bool] = Field(default_factory=dict)
+    evidence: VictimEvidence | None = Field(default=None, description="victims: what the report rests on")
+
+    @model_validator(mode="after")
+    def _victim_fields(self) -> Report:
+        if self.kind == "victim":
+            if self.state is not None and self.state not in VICTIM_STATES:
+                raise ValueError(f"a victim's state is one of {', '.join(VICTIM_STATES)}, "
+                                 f"not {self.state!r}")
+            if self.image is not None and len(self.image) > MAX_VICTIM_IMAGE:
+                raise ValueError(f"a victim's image is at most {MAX_VICTIM_IMAGE} bytes, "
+                                 f"not {len(self.image)}")
+        return self
 
 
 class IngestAck(Message):

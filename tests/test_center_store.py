@@ -70,7 +70,9 @@ def test_victims_within_merge_distance_merge_across_and_within_robots(store: Sto
     assert v["position"][0] == pytest.approx((10 * 0.6 + 10.6 * 0.9 + 10 * 0.3) / 1.8, abs=1e-3)
     assert v["position"][1] == pytest.approx((10 * 0.6 + 10 * 0.9 + 10.8 * 0.3) / 1.8, abs=1e-3)
     kinds = [i["kind"] for i in store.incidents(q())]
-    assert kinds.count("victim_found") == 2 and kinds.count("victim_confirmed") == 1
+    # a report without a state claims a victim outright: found, confirmed, no state change
+    assert kinds.count("victim_found") == 2 and "victim_confirmed" not in kinds
+    assert v["state"] == "confirmed" and v["image"] is False
 
 
 def test_merge_distance_is_a_setting_and_is_3d(tmp_path: Path) -> None:

@@ -24,7 +24,8 @@ from common.node import GetReply, get, open_session
 COLUMNS: dict[str, tuple[str, ...]] = {
     "robots": ("robot", "online", "online_since", "offline_since", "last_report", "reports",
                "services"),
-    "victims": ("id", "label", "position", "confidence", "sightings", "robots", "last_seen"),
+    "victims": ("id", "state", "label", "position", "confidence", "sightings", "image", "robots",
+                "last_seen"),
     "obstacles": ("id", "label", "position", "confidence", "sightings", "robots", "last_seen"),
     "openings": ("id", "label", "state", "width", "passable", "position", "sightings", "robots",
                  "last_seen"),

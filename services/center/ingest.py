@@ -110,7 +110,9 @@ class Ingest(StoreBase):
              r.latitude, r.longitude, r.track_id, r.state, r.width, r.description,
              json.dumps(r.details), object_id),
         )
-        if r.image is not None:
+        if r.kind == "victim":
+            self._victim(r, robot, object_id, pos, now, batch)
+        elif r.image is not None:
             w.execute("INSERT INTO images VALUES (?, ?)", (r.report_id, r.image))
         batch.counters["reports"] += 1
         batch.counters[f"reports.{r.kind}"] += 1
@@ -120,12 +122,26 @@ class Ingest(StoreBase):
         entry[2][r.kind] += 1
         return Ingested(r.report_id, duplicate=False, object_id=object_id)
 
+    def _tracked(self, r: Report, robot: str) -> tuple[Any, ...] | None:
+        """The victim object this robot run's track was merged into before, if any: a track
+        stays one victim even as its position drifts, and never merges into a neighbour."""
+        run = _run_of(r.report_id)
+        if r.kind != "victim" or r.track_id is None or run is None:
+            return None
+        found = self._w.execute(
+            "SELECT object_id FROM victim_tracks WHERE robot = ? AND run = ? AND track = ?",
+            (robot, run, r.track_id)).fetchone()
+        if found is None:
+            return None
+        row: tuple[Any, ...] | None = self._w.execute(
+            f"SELECT {_ROW_COLS} FROM objects WHERE id = ?", (found[0],)).fetchone()
+        return row
+
     def _nearest(self, kind: str, grp: str, pos: tuple[float, float, float]) -> tuple[Any, ...] | None:
         cx, cy = math.floor(pos[0] / self.merge_m), math.floor(pos[1] / self.merge_m)
         best, best_d = None, self.merge_m
         for row in self._w.execute(
-            "SELECT id, x, y, z, w, confidence, sightings, robots, state, passable, label, "
-            "state_stamp "
+            f"SELECT {_ROW_COLS} "
             "FROM objects INDEXED BY objects_xy "
             "WHERE cx BETWEEN ? AND ? AND cy BETWEEN ? AND ? AND kind = ? AND grp = ?",
             (cx - 1, cx + 1, cy - 1, cy + 1, kind, grp),
@@ -143,7 +159,9 @@ class Ingest(StoreBase):
         passable = r.details.get("passable")
         passable_i = int(passable) if isinstance(passable, bool) else None
         weight = max(r.confidence, _MIN_WEIGHT)
-        row = self._nearest(r.kind, grp, pos) if pos is not None else None
+        row = self._tracked(r, robot)
+        if row is None and pos is not None:
+            row = self._nearest(r.kind, grp, pos)
         if pos is not None:
             batch.extents[r.kind] = _grow(batch.extents.get(r.kind) or self._extents.get(r.kind),
                                           pos[0], pos[1])
@@ -170,7 +188,8 @@ class Ingest(StoreBase):
             # an opening's state is the one seen last by the robots' clocks, not the one that
             # arrived last: recovered and retried reports come late, and out of order
             newer = seen is None or r.header.stamp >= seen
-            assert pos is not None
+            if pos is None:
+                pos = (ox, oy, oz)
             nw = ow + weight
             x, y, z = ((ox * ow + pos[0] * weight) / nw, (oy * ow + pos[1] * weight) / nw,
                        (oz * ow + pos[2] * weight) / nw)
@@ -202,16 +221,47 @@ class Ingest(StoreBase):
                 self._incident(now, "opening_changed", robot, object_id, r, (x, y, z),
                                f"opening #{object_id}{_label(label)}{_at((x, y, z))} "
                                f"{what} (seen by {robot})", batch)
-        new_robot = w.execute(
+        w.execute(
             "INSERT INTO object_robots VALUES (?, ?, ?, 1, ?) ON CONFLICT (robot, object_id) "
-            "DO UPDATE SET sightings = sightings + 1, last_seen = excluded.last_seen "
-            "RETURNING sightings",
+            "DO UPDATE SET sightings = sightings + 1, last_seen = excluded.last_seen",
             (robot, object_id, r.kind, now),
-        ).fetchone()[0] == 1
-        if row is not None and new_robot and r.kind == "victim":
-            self._incident(now, "victim_confirmed", robot, object_id, r, pos,
-                           f"victim #{object_id} confirmed by {robot}{_at(pos)}", batch)
+        )
         return object_id
+
+    def _victim(self, r: Report, robot: str, object_id: int, pos: tuple[float, float, float] | None,
+                now: float, batch: _Batch) -> None:
+        """A victim report's state, evidence and picture. The victim's state is the best its
+        tracks report (confirmed over candidate over withdrawn: one robot's withdrawn track
+        does not withdraw a person another track confirmed); a change is an incident. A
+        report without a state claims a victim outright (confirmed). The picture is kept
+        once per victim: the one with the best ``image_score``."""
+        w = self._w
+        state = r.state or "confirmed"
+        run = _run_of(r.report_id) or r.report_id
+        track = r.track_id if r.track_id is not None else -1
+        before = w.execute("SELECT state FROM victim_tracks WHERE object_id = ?", (object_id,)).fetchall()
+        old = _best_state(s for (s,) in before) if before else None
+        w.execute(
+            "INSERT INTO victim_tracks VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (robot, run, track) "
+            "DO UPDATE SET state = excluded.state, stamp = excluded.stamp "
+            "WHERE excluded.stamp >= victim_tracks.stamp",
+            (robot, run, track, object_id, state, r.header.stamp))
+        new = _best_state(s for (s,) in w.execute(
+            "SELECT state FROM victim_tracks WHERE object_id = ?", (object_id,)))
+        evidence = r.evidence.model_dump_json() if r.evidence is not None else None
+        w.execute("UPDATE objects SET state = ?, evidence = coalesce(?, evidence) WHERE id = ?",
+                  (new, evidence, object_id))
+        if r.image is not None:
+            score = r.evidence.image_score if r.evidence is not None else 0.0
+            w.execute(
+                "INSERT INTO victim_images VALUES (?, ?, ?, ?) ON CONFLICT (object_id) DO UPDATE SET "
+                "report_id = excluded.report_id, score = excluded.score, data = excluded.data "
+                "WHERE excluded.score >= victim_images.score",
+                (object_id, r.report_id, score, r.image))
+        if old is not None and new != old and new in ("confirmed", "withdrawn"):
+            why = r.description or r.label
+            self._incident(now, f"victim_{new}", robot, object_id, r, pos,
+                           f"victim #{object_id} {new} by {robot}{_at(pos)}: {why}", batch)
 
     def _incident(self, t: float, kind: str, robot: str | None, object_id: int | None,
                   r: Report | None, pos: Sequence[float] | None, summary: str,
@@ -299,6 +349,23 @@ class Ingest(StoreBase):
             self._counters.update(batch.counters)
             self.generation += 1
         return kinds
+
+
+#: The columns :meth:`Ingest._merge` reads of an object it merges a report into.
+_ROW_COLS = ("id, x, y, z, w, confidence, sightings, robots, state, passable, label, state_stamp")
+#: A victim's state from its tracks' states: the first of these any track reports.
+_STATE_ORDER = ("confirmed", "candidate", "withdrawn")
+
+
+def _best_state(states: Iterable[str]) -> str:
+    seen = set(states)
+    return next((s for s in _STATE_ORDER if s in seen), "withdrawn")
+
+
+def _run_of(report_id: str) -> str | None:
+    """The fusion run of a ``<robot>:<run>:<kind>:<n>`` report id; None for another form."""
+    parts = report_id.split(":")
+    return parts[1] if len(parts) == 4 else None
 
 
 def _label(label: str) -> str:

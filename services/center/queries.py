@@ -22,7 +22,8 @@ from services.center.selector import Selector
 _OBJECT_COLS = (
     "o.id, o.kind, o.label, o.x, o.y, o.z, o.confidence, o.last_confidence, o.sightings, "
     "o.robots, o.first_seen, o.last_seen, o.state, o.width, o.passable, o.description, "
-    "o.best_report, o.last_report"
+    "o.best_report, o.last_report, o.evidence, "
+    "EXISTS (SELECT 1 FROM victim_images i WHERE i.object_id = o.id)"
 )
 #: One GeoJSON Feature per object; robot ids are single key chunks, so joining them needs no
 #: escaping. Absent state/width/passable/description are null.
@@ -121,6 +122,8 @@ class Queries(StoreBase):
             where = Where().add("o.kind = ?", kind)
         if p.kind is not None:
             where.add("o.label = ?", p.kind)
+        if p.state is not None:
+            where.add("o.state = ?", p.state)
         where.time(seen, p).bbox(p, cell_m=self.merge_m)
         sql = f"SELECT {_OBJECT_COLS} FROM {frm} {where.sql()} ORDER BY {seen} DESC LIMIT ?"
         return self._reader().execute(sql, (*where.args, p.limit)).fetchall()
@@ -156,7 +159,7 @@ class Queries(StoreBase):
     @staticmethod
     def _object(row: Sequence[Any], geo: GeoOrigin | None) -> dict[str, Any]:
         (oid, kind, label, x, y, z, conf, last_conf, sightings, robots, first, last, state,
-         width, passable, description, best, last_report) = row
+         width, passable, description, best, last_report, evidence, image) = row
         out: dict[str, Any] = {
             "id": oid, "kind": kind, "label": label,
             "position": None if x is None else [round(x, 3), round(y, 3), round(z, 3)],
@@ -174,8 +177,18 @@ class Queries(StoreBase):
             out["passable"] = bool(passable)
         if description:
             out["description"] = description
+        if kind == "victim":
+            out["state"] = state or "confirmed"
+            out["image"] = bool(image)
+            out["evidence"] = json.loads(evidence) if evidence else None
         out["report_id"], out["best_report_id"] = last_report, best
         return out
+
+    def victim_image(self, victim: int) -> bytes | None:
+        """The JPEG kept for victim ``victim``, or None."""
+        row = self._reader().execute("SELECT data FROM victim_images WHERE object_id = ?",
+                                     (victim,)).fetchone()
+        return None if row is None else bytes(row[0])
 
     def incidents(self, p: Selector) -> list[dict[str, Any]]:
         """The timeline, newest first."""

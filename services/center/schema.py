@@ -1,7 +1,10 @@
 """The center store's tables and the state every part of it shares.
 
 Tables (all positions in the site frame, metres): ``reports`` (every report once, by
-``report_id``), ``objects`` (the merged picture; ``cx``/``cy`` are ``merge_m`` cells),
+``report_id``), ``objects`` (the merged picture; ``cx``/``cy`` are ``merge_m`` cells; a
+victim's ``state`` is candidate/confirmed/withdrawn and ``evidence`` the latest JSON of
+what it rests on), ``victim_tracks`` (each robot run's track of a victim and the state it
+last reported), ``victim_images`` (one picture per victim, the best kept),
 ``object_robots`` (who sighted what), ``robots`` and ``robot_kinds``, ``incidents`` (the
 timeline), ``counters`` (counts kept at each commit, so nothing needs ``COUNT(*)``) and
 ``meta`` (``merge_m`` and the geographic origin). :class:`StoreBase` opens the database
@@ -29,8 +32,8 @@ OBJECT_QUERIES: dict[str, str] = {
 }
 #: What an incident can be (the ``kind`` parameter of ``sar/center/incidents``).
 INCIDENT_KINDS = frozenset({
-    "victim_found", "victim_confirmed", "obstacle_found", "opening_found", "opening_changed",
-    "area_inaccessible", "hazard_found", "robot_online", "robot_offline", "service_up",
+    "victim_found", "victim_confirmed", "victim_withdrawn", "obstacle_found", "opening_found",
+    "opening_changed", "area_inaccessible", "hazard_found", "robot_online", "robot_offline", "service_up",
     "service_down",
 })
 
@@ -71,7 +74,8 @@ CREATE TABLE IF NOT EXISTS objects (
     description TEXT NOT NULL,
     best_report TEXT NOT NULL,
     last_report TEXT NOT NULL,
-    state_stamp REAL
+    state_stamp REAL,
+    evidence TEXT
 );
 CREATE INDEX IF NOT EXISTS objects_seen ON objects (kind, last_seen);
 CREATE INDEX IF NOT EXISTS objects_label ON objects (kind, label, last_seen);
@@ -88,6 +92,22 @@ CREATE TABLE IF NOT EXISTS object_robots (
     PRIMARY KEY (robot, object_id)
 ) WITHOUT ROWID;
 CREATE INDEX IF NOT EXISTS object_robots_seen ON object_robots (robot, kind, last_seen);
+CREATE TABLE IF NOT EXISTS victim_tracks (
+    robot TEXT NOT NULL,
+    run TEXT NOT NULL,
+    track INTEGER NOT NULL,
+    object_id INTEGER NOT NULL,
+    state TEXT NOT NULL,
+    stamp REAL NOT NULL,
+    PRIMARY KEY (robot, run, track)
+) WITHOUT ROWID;
+CREATE INDEX IF NOT EXISTS victim_tracks_object ON victim_tracks (object_id);
+CREATE TABLE IF NOT EXISTS victim_images (
+    object_id INTEGER PRIMARY KEY,
+    report_id TEXT NOT NULL,
+    score REAL NOT NULL,
+    data BLOB NOT NULL
+);
 CREATE TABLE IF NOT EXISTS robots (
     robot TEXT PRIMARY KEY,
     online INTEGER NOT NULL DEFAULT 0,
@@ -137,6 +157,9 @@ class StoreBase:
         columns = {row[1] for row in self._w.execute("PRAGMA table_info(objects)")}
         if "state_stamp" not in columns:  # a store written before openings kept their stamp
             self._w.execute("ALTER TABLE objects ADD COLUMN state_stamp REAL")
+            self._w.commit()
+        if "evidence" not in columns:  # a store written before victims carried their evidence
+            self._w.execute("ALTER TABLE objects ADD COLUMN evidence TEXT")
             self._w.commit()
         self._configured_geo = geo_origin
         self._tuned = threading.local()

@@ -18,7 +18,7 @@ from common.messages import ID_PATTERN
 from common.node import QueryError
 
 #: Every parameter a center query understands; each key accepts a subset.
-PARAMETERS = frozenset({"since", "until", "robot", "kind", "limit", "bbox", "format"})
+PARAMETERS = frozenset({"since", "until", "robot", "kind", "state", "limit", "bbox", "format"})
 _ID = re.compile(ID_PATTERN)
 
 Format = Literal["json", "msgpack"]
@@ -32,6 +32,7 @@ class Selector:
     until: float | None = None
     robot: str | None = None
     kind: str | None = None
+    state: str | None = None
     limit: int = 100
     bbox: tuple[float, float, float, float] | None = None
     format: Format = "json"
@@ -110,13 +111,15 @@ def parse_selector(
     key: str,
     allowed: frozenset[str] = PARAMETERS,
     kinds: frozenset[str] | None = None,
+    states: frozenset[str] | None = None,
     default_limit: int = 100,
     max_limit: int = 10_000,
     now: float | None = None,
 ) -> Selector:
     """Check ``raw`` selector parameters for the query ``key``.
 
-    ``kinds`` lists the values ``kind`` may take (None: any valid id). Raises
+    ``kinds`` lists the values ``kind`` may take (None: any valid id), ``states`` those of
+    ``state`` (None: any valid id). Raises
     :class:`QueryError` naming the first problem found.
     """
     now = time.time() if now is None else now
@@ -133,6 +136,9 @@ def parse_selector(
     kind = _parse_id("kind", raw["kind"]) if "kind" in raw else None
     if kind is not None and kinds is not None and kind not in kinds:
         raise QueryError(f"kind={kind!r} for {key}: one of {', '.join(sorted(kinds))}")
+    state = _parse_id("state", raw["state"]) if "state" in raw else None
+    if state is not None and states is not None and state not in states:
+        raise QueryError(f"state={state!r} for {key}: one of {', '.join(sorted(states))}")
     fmt = raw.get("format", "json")
     if fmt not in ("json", "msgpack"):
         raise QueryError(f"format={fmt!r}: one of json, msgpack")
@@ -141,6 +147,7 @@ def parse_selector(
         until=until,
         robot=_parse_id("robot", raw["robot"]) if "robot" in raw else None,
         kind=kind,
+        state=state,
         limit=_parse_limit(raw["limit"], max_limit) if "limit" in raw else default_limit,
         bbox=_parse_bbox(raw["bbox"]) if "bbox" in raw else None,
         format="msgpack" if fmt == "msgpack" else "json",

@@ -38,8 +38,8 @@ from common import keys
 from common import log as logs
 from common.codec import DecodeError, decode, encode, encoding_of
 from common.config import NodeSettings
-from common.messages import REPORT_KINDS, Header, IngestAck, Report
-from common.node import BatchQueryable, IncomingQuery, Node
+from common.messages import REPORT_KINDS, VICTIM_STATES, Header, IngestAck, Report
+from common.node import BatchQueryable, IncomingQuery, Node, QueryError
 from services.center.cache import Encoded, ReplyCache
 from services.center.geo import GeoOrigin
 from services.center.ingest import Ingested
@@ -50,6 +50,7 @@ from services.center.store import Store
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
+JPEG = zenoh.Encoding.IMAGE_JPEG
 ACK_ENCODING = zenoh.Encoding(encoding_of(IngestAck))
 #: How often robots' liveliness changes are looked at (they are debounced anyway).
 LIVELINESS_TICK_S = 0.05
@@ -96,6 +97,7 @@ class Query:
     answer: Answer
     allowed: frozenset[str] = PARAMETERS
     kinds: frozenset[str] | None = None
+    states: frozenset[str] | None = None
     #: the default ``limit`` is the settings' ``map_limit`` instead of ``default_limit``
     map_limit: bool = False
     #: replies may be kept until the next commit (unless the time range moves with the clock)
@@ -140,14 +142,18 @@ def _stats(center: Center, key: str, p: Selector) -> Any:
             "center": center.node.metrics.snapshot(), "uptime_s": round(center.node.uptime_s, 3)}
 
 
+#: The parameters of queries whose objects have no victim state.
+_NO_STATE = PARAMETERS - {"state"}
 #: Every query key of the center (``keys.CENTER_QUERIES``), in that order.
 QUERIES: dict[str, Query] = {
     "robots": Query(_rows(Store.robots),
                     allowed=frozenset({"since", "until", "robot", "kind", "limit", "format"}),
                     kinds=frozenset({"online", "offline"})),
-    **{name: Query(_objects(name)) for name in OBJECT_QUERIES},
-    "incidents": Query(_rows(Store.incidents), kinds=INCIDENT_KINDS),
-    "map": Query(_map, kinds=frozenset(REPORT_KINDS), map_limit=True),
+    **{name: Query(_objects(name), allowed=_NO_STATE) for name in OBJECT_QUERIES},
+    # a victim's state: ``state`` = candidate, confirmed or withdrawn (all of them without it)
+    "victims": Query(_objects("victims"), states=frozenset(VICTIM_STATES)),
+    "incidents": Query(_rows(Store.incidents), allowed=_NO_STATE, kinds=INCIDENT_KINDS),
+    "map": Query(_map, allowed=_NO_STATE, kinds=frozenset(REPORT_KINDS), map_limit=True),
     "stats": Query(_stats, allowed=frozenset({"format"}), cacheable=False),
 }
 
@@ -171,6 +177,7 @@ class Center:
             node.queryable(keys.center(name), partial(self._serve, name, query), pool=pool)
         node.queryable(keys.center("robots") + "/*", partial(self._serve, "robot", None),
                        complete=False, pool=pool)
+        node.queryable(keys.center("victims") + "/*/image", self._image, complete=False, pool=pool)
         # Robots thought online before a restart: confirmed or marked offline once the
         # liveliness history has had time to arrive.
         settle = time.monotonic() + max(1.0, 2 * settings.liveliness_debounce_s)
@@ -321,10 +328,25 @@ class Center:
     def _compute(self, name: str, query: Query, raw: dict[str, str]) -> list[Encoded]:
         key = keys.center(name)
         s = self.settings
-        p = parse_selector(raw, key=key, allowed=query.allowed, kinds=query.kinds,
+        p = parse_selector(raw, key=key, allowed=query.allowed, kinds=query.kinds, states=query.states,
                            default_limit=s.map_limit if query.map_limit else s.default_limit,
                            max_limit=s.max_limit)
         return [(key, *_encode(query.answer(self, key, p), p))]
+
+    def _image(self, q: IncomingQuery) -> None:
+        """``sar/center/victims/<id>/image``: the victim's best picture (image/jpeg), or an
+        error reply saying why there is none."""
+        t0 = time.perf_counter()
+        try:
+            part = q.key.split("/")[-2]
+            if not part.isdigit():
+                raise QueryError(f"{q.key}: a victim id is a number, as in sar/center/victims/3/image")
+            data = self.store.victim_image(int(part))
+            if data is None:
+                raise QueryError(f"victim {part}: no picture (unknown victim, or no camera view of it)")
+            q.reply(q.key, data, JPEG)
+        finally:
+            self.node.timing("query_victim_image_ms", (time.perf_counter() - t0) * 1e3)
 
     def _robot_replies(self, asked: str, raw: dict[str, str]) -> list[Encoded]:
         """``sar/center/robots/<robot>``: one reply per known robot the key expression names."""

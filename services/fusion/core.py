@@ -49,7 +49,14 @@ from services.fusion.reports import ImageBuffer, Reporter, crop_jpeg
 from services.fusion.shapes import Shape, classify_all, size_ranges
 from services.fusion.sync import OdometryBuffer, Pose
 from services.fusion.tracker import Tracker
-from services.fusion.victims import camera_state, camera_usable, possible_victim
+from services.fusion.victims import (
+    Sighting,
+    VictimMap,
+    VictimTrack,
+    camera_state,
+    camera_usable,
+    possible_victim,
+)
 
 #: Detection roles that are places, not objects: they go to the openings, not to clusters.
 PLACE_ROLES = ("door", "window", "stairs")
@@ -84,6 +91,9 @@ class Observation:
     victim_confidence: float = 0.0
     report_obstacle: bool = False
     camera_label: bool = False  # the label is the camera's: its track vote counts double
+    shape: str = ""  # the cluster's LiDAR shape class ("" without a cluster)
+    height: float = 0.0  # the cluster's top above the ground (0 without a cluster), m
+    detectability: float = 0.0  # how surely a usable camera would have boxed a person here
 
 
 @dataclass(frozen=True)
@@ -93,6 +103,7 @@ class _Where:
     position: np.ndarray
     distance: float
     box: OrientedBox
+    height: float  # top above the ground, m
 
 
 #: Sample points per side of an image box for the share of it hidden behind nearer clusters.
@@ -137,6 +148,8 @@ class Fusion:
         self._last_inaccessible: np.ndarray | None = None
         self._seq = {"objects": 0, "openings": 0}
         self._widths: dict[int, _Widths] = {}
+        self.victims = VictimMap(p)
+        self._ceiling_seen = -math.inf
 
     # --- bookkeeping -------------------------------------------------------------------
 
@@ -237,10 +250,10 @@ class Fusion:
                 else np.zeros(len(cl)))
         for i, (c, shape) in enumerate(zip(cl, shapes, strict=True)):
             where = _Where(centres[i], c.range,
-                           (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)))
+                           (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)), c.height)
             j, iou = by_cluster.get(i, (-1, 0.0))
             if 0 <= j < n_yolo:
-                obs.append(self._fused(where, objs[j][0], objs[j][1], iou))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape.label))
                 continue
             alone = self._lidar_only(where, shape, float(seen[i]))
             if j < 0:
@@ -248,9 +261,10 @@ class Fusion:
             elif alone.possible_victim:
                 # a floor obstacle says "something lies on the floor here", as a lying person
                 # does: it corroborates the cluster, it is no evidence against the person shape
-                obs.append(replace(alone, sources=["camera", "lidar3d"], image_box=_box2d(objs[j][1])))
+                obs.append(replace(alone, sources=["camera", "lidar3d"], image_box=_box2d(objs[j][1]),
+                                   detectability=0.0))
             else:
-                obs.append(self._fused(where, objs[j][0], objs[j][1], iou))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape.label))
         matched = {j for j, _ in by_cluster.values()}
         # a floor obstacle no cluster corroborates, where a 3D scan covered the floor, is
         # dropped: vision's floor analysis alone is too noisy (README, measured)
@@ -259,19 +273,34 @@ class Fusion:
                   if j not in matched and not (lidar_saw and objs[j][0].label == FLOOR_LABEL)]
         if lonely:
             obs += self._camera_only(clusters, [objs[j][0] for j in lonely], boxes[lonely], calib)
+        obs = self._indoor_labels(obs, clusters)
         pose = self._pose(clusters.header.stamp)
         header = self._header(clusters.header.stamp, "objects")
         result = self._track_objects(obs, header, pose, camera_ok, state)
         result.reports += self._hazards(clusters, t_base, pose, header)
         return result
 
-    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float) -> Observation:
+    def _indoor_labels(self, obs: list[Observation], clusters: Clusters) -> list[Observation]:
+        """Under a ceiling (one seen within ``indoor_hold_s``), a car or a bicycle is a
+        detector's or a size rule's mistake: such labels become a generic ``obstacle``
+        (its report gives the size), counted in ``outdoor_labels_indoors``."""
+        stamp = clusters.header.stamp
+        if sees_ceiling(clusters, self.params):
+            self._ceiling_seen = stamp
+        if not 0.0 <= stamp - self._ceiling_seen <= self.params.indoor_hold_s:
+            return obs
+        outdoor = set(self.params.outdoor_labels)
+        out = [replace(o, label="obstacle") if o.label in outdoor else o for o in obs]
+        self.count("outdoor_labels_indoors", sum(o.label in outdoor for o in obs))
+        return out
+
+    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float, shape: str) -> Observation:
         conf = min(1.0, d.score + (1.0 - d.score) * 0.5 * iou)  # the LiDAR corroborates the box
         return Observation(
             label=d.label, role=d.role, sources=["camera", "lidar3d"], confidence=conf,
             position=where.position, distance=where.distance, box=where.box, image_box=_box2d(box),
             victim_confidence=conf if d.role == "victim" else 0.0, report_obstacle=d.role == "obstacle",
-            camera_label=True,
+            camera_label=True, shape=shape, height=where.height,
         )
 
     def _lidar_only(self, where: _Where, shape: Shape, detectability: float) -> Observation:
@@ -289,6 +318,7 @@ class Fusion:
             position=where.position, distance=where.distance, box=where.box, image_box=None,
             possible_victim=flag,
             victim_confidence=vconf, report_obstacle=role == "obstacle",
+            shape=shape.label, detectability=detectability, height=where.height,
         )
 
     def _camera_only(self, clusters: Clusters, dets: Sequence[Detection], boxes: np.ndarray,
@@ -364,8 +394,12 @@ class Fusion:
                        state: str) -> FrameResult:
         stamp = header.stamp
         site = transform(pose.matrix, np.array([o.position for o in obs]).reshape(-1, 3))
+        resets = self.objects.resets
         tracks = self.objects.update(site, stamp)
-        objects, reports = [], []
+        if self.objects.resets != resets:
+            self.victims.reset()
+        robot_xy = (float(pose.matrix[0, 3]), float(pose.matrix[1, 3]))
+        objects, reports, sightings = [], [], []
         for o, t, ps in zip(obs, tracks, site, strict=True):
             t.vote(o.role, o.confidence * (2.0 if o.camera_label else 1.0))
             centre, size, yaw = o.box
@@ -377,20 +411,48 @@ class Fusion:
                 victim_confidence=min(1.0, max(0.0, o.victim_confidence)),
             )
             objects.append(fo)
-            if not self.objects.confirmed(t):
+            sightings.append(self._sighting(o, fo, ps, robot_xy))
+            if o.role == "victim" or not self.objects.confirmed(t):
                 continue
-            best = t.best()
-            # a possible (LiDAR-only) victim is reported once, and again when the camera confirms it
-            level = "victim:possible" if o.possible_victim else "victim:confirmed"
-            if best == "victim" and o.role == "victim" and level not in t.reported and \
-                    "victim:confirmed" not in t.reported:
-                t.reported.add(level)
-                reports.append(self.reporter.victim(fo, header, self._crop(fo, stamp)))
-            elif best == "obstacle" and o.report_obstacle and "obstacle" not in t.reported:
+            if t.best() == "obstacle" and o.report_obstacle and "obstacle" not in t.reported:
                 t.reported.add("obstacle")
                 reports.append(self.reporter.obstacle(fo, header))
+        for place in self.victims.update(sightings):
+            self._keep_picture(place, sightings, stamp)
+            new = place.state(self.params)
+            if new is not None and new != place.reported and place.last is not None:
+                place.reported = new
+                fo = place.last.model_copy(update={"track_id": place.id,
+                                                   "position_site": _vec(place.position)})
+                reports.append(self.reporter.victim(fo, header, new, place.evidence(), place.image))
         msg = FusedObjects(header=header, objects=objects, camera_used=camera_ok, camera_state=state)
         return FrameResult(objects=msg, reports=reports)
+
+    def _sighting(self, o: Observation, fo: FusedObject, site: np.ndarray,
+                  robot_xy: tuple[float, float]) -> Sighting:
+        """What an observation says about a victim's place."""
+        person = o.role == "victim"
+        camera_box = person and o.camera_label
+        return Sighting(
+            position=site, person=person, camera_agrees=camera_box and "lidar3d" in o.sources,
+            clear_miss=o.possible_victim and o.detectability >= self.params.clear_view,
+            sources=o.sources, shape=o.shape, height=o.height,
+            detector_label=o.label if camera_box else None,
+            detector_score=o.confidence if camera_box else None, distance=o.distance,
+            robot_xy=robot_xy, obj=fo, image_box=o.image_box if camera_box else None)
+
+    def _keep_picture(self, place: VictimTrack, sightings: Sequence[Sighting], stamp: float) -> None:
+        """Keep the best crop of a person box at the place (box area × score, ``crop_better``
+        times the kept one's to replace it: each crop is a JPEG encode)."""
+        for s in sightings:
+            if s.image_box is None or s.obj is not place.last:
+                continue
+            x1, y1, x2, y2 = s.image_box
+            score = max(0.0, x2 - x1) * max(0.0, y2 - y1) * (s.detector_score or 0.0)
+            if score > place.image_score * self.params.crop_better:
+                jpeg = self._crop(s.obj, stamp)
+                if jpeg is not None:
+                    place.image, place.image_score = jpeg, score
 
     def _crop(self, obj: FusedObject, stamp: float) -> bytes | None:
         calib = self.calibration
@@ -399,8 +461,9 @@ class Fusion:
             return None
         if abs(image.header.stamp - stamp) > max(self.params.slop(), self.params.frame_period):
             return None
+        p = self.params
         return crop_jpeg(image, obj.image_box, (calib.image_width, calib.image_height),
-                         self.params.crop_margin, self.params.crop_quality)
+                         p.crop_margin, p.crop_quality, p.crop_max_side, p.crop_max_bytes)
 
     def _hazards(self, clusters: Clusters, t_base: np.ndarray, pose: Pose, header: Header
                  ) -> list[Report]:
@@ -485,6 +548,20 @@ class Fusion:
                 reports.append(self.reporter.opening(o.model_copy(update={
                     "state": t.state, "width": width, "passable": passable}), header))
         return FrameResult(openings=Openings(header=header, openings=out), reports=reports)
+
+
+def sees_ceiling(clusters: Clusters, params: FusionParams) -> bool:
+    """Whether the scan shows a ceiling: the lidar stage's ceiling plane, or a ring of
+    returns overhead (a cluster at least ``ceiling_min_height`` above the ground, no thicker
+    than ``ceiling_ring_max_extent`` and ``ceiling_ring_min_length`` long). A low-cost
+    LiDAR's top ring sweeps a corridor's ceiling as one arc, too narrow to fit a plane to
+    (measured on the synthetic site: no ceiling plane in any of 385 scans, a ring in 323)."""
+    if clusters.ceiling is not None:
+        return True
+    return any(c.height - c.obb_size[2] >= params.ceiling_min_height
+               and c.obb_size[2] <= params.ceiling_ring_max_extent
+               and max(c.obb_size[0], c.obb_size[1]) >= params.ceiling_ring_min_length
+               for c in clusters.clusters)
 
 
 def _box2d(box: np.ndarray | Sequence[float]) -> tuple[float, float, float, float]:

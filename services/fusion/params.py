@@ -163,7 +163,54 @@ class FusionParams(BaseModel):
         default=2.0, gt=0, description="report again after moving this far while still blocked, m"
     )
     crop_margin: float = Field(default=0.15, ge=0, le=1, description="victim crop margin, share of box")
-    crop_quality: int = Field(default=85, ge=10, le=100, description="victim crop JPEG quality")
+    crop_quality: int = Field(default=85, ge=10, le=100, description="victim crop JPEG quality, at most")
+    crop_better: float = Field(
+        default=1.2, ge=1,
+        description="a victim's picture is replaced by one this much better (box area × score)")
+    crop_max_side: int = Field(default=320, ge=32, le=4096, description="victim crop longest side, px")
+    crop_max_bytes: int = Field(
+        default=30 * 1024, ge=1024, le=30 * 1024, description="victim crop JPEG size limit, bytes")
+
+    # --- victims: candidate → confirmed → withdrawn (services/fusion/victims.py) ----------
+    victim_gate: float = Field(
+        default=0.9, gt=0, description="a sighting this near a victim's place is of it (bird's eye), m")
+    contradict_gate: float = Field(
+        default=0.5, gt=0, description="another object this near a victim's place contradicts it, m")
+    confirm_person_share: float = Field(
+        default=0.7, gt=0, le=1,
+        description="confirmed only if at least this share of a track's sightings saw a person")
+    confirm_camera_hits: int = Field(
+        default=2, ge=1, description="confirmed by this many scans with a person box a cluster agrees with")
+    confirm_scans: int = Field(
+        default=10, ge=1,
+        description="or by this many person-shaped sightings from confirm_viewpoints places")
+    confirm_viewpoints: int = Field(
+        default=2, ge=1, description="distinct viewpoints for a LiDAR-only confirmation")
+    viewpoint_spacing: float = Field(
+        default=1.0, gt=0, description="robot positions this far apart are distinct viewpoints, m")
+    clear_view: float = Field(
+        default=0.8, ge=0, le=1,
+        description="a usable camera this sure to box a person there that boxes none contradicts")
+    close_range: float = Field(
+        default=10.0, gt=0, description="a LiDAR view this near shows a standing person's full height, m")
+    standing_min_height: float = Field(
+        default=1.3, gt=0, description="a near LiDAR-only standing shape lower than this is no person, m")
+    withdraw_window: int = Field(
+        default=15, ge=2, le=256, description="a candidate is judged on its last this many sightings")
+    withdraw_person_share: float = Field(
+        default=0.3, ge=0, lt=1, description="withdrawn when the recent person share falls below this")
+    outdoor_labels: list[str] = Field(
+        default_factory=lambda: ["vehicle", "cyclist", "car", "truck", "bus", "train", "bicycle",
+                                 "motorbike", "motorcycle", "aeroplane", "airplane", "boat"],
+        description="labels that cannot be inside a building: reported as 'obstacle' where a ceiling is seen")
+    ceiling_min_height: float = Field(
+        default=1.9, gt=0, description="a ring of returns this high above the ground is a ceiling's, m")
+    ceiling_ring_max_extent: float = Field(
+        default=0.15, gt=0, description="a ceiling ring is no thicker than this (vertically), m")
+    ceiling_ring_min_length: float = Field(
+        default=1.5, gt=0, description="a ceiling ring is at least this long, m")
+    indoor_hold_s: float = Field(
+        default=5.0, gt=0, description="a ceiling seen this recently (sensor time) means indoors, s")
     image_buffer: int = Field(default=8, ge=1, le=64, description="camera frames kept for crops")
 
     @model_validator(mode="after")

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from common.messages import (
+    MAX_VICTIM_IMAGE,
     Box2D,
     CompressedImage,
     FloorAssessment,
@@ -25,7 +26,12 @@ from common.messages import (
     Report,
     ReportKind,
     Vec3,
+    VictimEvidence,
+    VictimState,
 )
+
+#: How a victim's description names its sources.
+SOURCE_NAMES = {"camera": "camera", "lidar3d": "3D LiDAR", "lidar2d": "2D LiDAR"}
 
 
 class ImageBuffer:
@@ -44,9 +50,11 @@ class ImageBuffer:
 
 
 def crop_jpeg(image: CompressedImage, box: Box2D, box_size: tuple[int, int], margin: float,
-              quality: int) -> bytes | None:
+              quality: int, max_side: int = 320, max_bytes: int = MAX_VICTIM_IMAGE) -> bytes | None:
     """JPEG of ``box`` (pixels of an image of ``box_size`` = (w, h)) cut from ``image``,
-    enlarged by ``margin`` of its size each side; None if the frame cannot be decoded."""
+    enlarged by ``margin`` of its size each side, scaled down to ``max_side`` pixels and
+    re-encoded at lower quality until it fits ``max_bytes`` (a report stays small on a thin
+    link); None if the frame cannot be decoded or the crop cannot be made that small."""
     frame = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_COLOR)
     if frame is None:
         return None
@@ -58,8 +66,16 @@ def crop_jpeg(image: CompressedImage, box: Box2D, box_size: tuple[int, int], mar
     r0, r1 = int(max(0, (y1 - my) * sy)), int(min(h, (y2 + my) * sy + 1))
     if c1 - c0 < 2 or r1 - r0 < 2:
         return None
-    ok, jpeg = cv2.imencode(".jpg", frame[r0:r1, c0:c1], [cv2.IMWRITE_JPEG_QUALITY, quality])
-    return jpeg.tobytes() if ok else None
+    crop = frame[r0:r1, c0:c1]
+    scale = max_side / max(crop.shape[:2])
+    if scale < 1.0:
+        crop = cv2.resize(crop, (max(2, round(crop.shape[1] * scale)), max(2, round(crop.shape[0] * scale))),
+                          interpolation=cv2.INTER_AREA)
+    for q in range(quality, 9, -15):
+        ok, jpeg = cv2.imencode(".jpg", crop, [cv2.IMWRITE_JPEG_QUALITY, q])
+        if ok and len(jpeg) <= max_bytes:
+            return jpeg.tobytes()
+    return None
 
 
 class Reporter:
@@ -78,15 +94,18 @@ class Reporter:
     def _report(self, kind: ReportKind, header: Header, **fields: object) -> Report:
         return Report(header=header, report_id=self.next_id(kind), kind=kind, **fields)
 
-    def victim(self, obj: FusedObject, header: Header, image: bytes | None) -> Report:
-        how = "camera + 3D LiDAR" if "camera" in obj.sources and "lidar3d" in obj.sources else (
-            "camera" if "camera" in obj.sources else "3D LiDAR shape")
+    def victim(self, obj: FusedObject, header: Header, state: VictimState, evidence: VictimEvidence,
+               image: bytes | None) -> Report:
+        """A victim's state with what it rests on; ``image`` is the best crop so far."""
+        how = " + ".join(SOURCE_NAMES[s] for s in evidence.sources) or "nothing"
         conf = obj.victim_confidence or obj.confidence
         return self._report(
             "victim", header, label=obj.label, confidence=conf, position_site=obj.position_site,
-            track_id=obj.track_id, image=image,
-            description=f"person needing rescue ({how}), {obj.distance:.1f} m from the robot",
-            details={"distance_m": round(obj.distance, 3), "sources": "+".join(obj.sources),
+            track_id=obj.track_id, image=image, state=state, evidence=evidence,
+            description=(f"{state} person needing rescue ({how}; {evidence.person_sightings} of "
+                         f"{evidence.sightings} scans, {evidence.viewpoints} viewpoints), "
+                         f"{obj.distance:.1f} m from the robot"),
+            details={"distance_m": round(obj.distance, 3), "sources": "+".join(evidence.sources),
                      "possible": obj.possible_victim},
         )
 

@@ -4,7 +4,9 @@ Starts a server side (router, center) and a robot side (router, lidar, vision, f
 uplink, and a replay of the synthetic disaster site standing in for the drivers), each
 service its own OS process talking only through zenoh; shows progress while the site is
 replayed; then prints what the control center knows and checks it against the scene's
-ground truth. Exits 0 only if the center got every person of the scene.
+ground truth: every person must be a confirmed victim (matched one-to-one, within
+``FOUND_WITHIN_M``), and at least ``MIN_PRECISION`` of the confirmed victims must lie that
+near a person. Lists each false victim with its evidence; exits 0 only if both hold.
 """
 
 from __future__ import annotations
@@ -21,7 +23,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
+from scipy.optimize import linear_sum_assignment
 
 from common import keys
 from common.config import NodeSettings
@@ -33,6 +37,8 @@ from services.launcher.supervisor import Supervisor
 
 #: A victim within this distance (m, site frame) of a person of the scene counts as found.
 FOUND_WITHIN_M = 1.5
+#: The demo fails when fewer of the confirmed victims than this are true.
+MIN_PRECISION = 0.9
 DEFAULT_SCENE = "deploy/scenes/default.yaml"
 
 
@@ -78,8 +84,9 @@ def table(title: str, items: list[dict[str, Any]], cols: list[tuple[str, str]]) 
 
 
 VIEWS: dict[str, list[tuple[str, str]]] = {
-    "victims": [("id", "id"), ("label", "label"), ("position", "position"),
-                ("confidence", "confidence"), ("sightings", "sightings"), ("robots", "robots")],
+    "victims": [("id", "id"), ("state", "state"), ("label", "label"), ("position", "position"),
+                ("confidence", "confidence"), ("sightings", "sightings"), ("image", "image"),
+                ("robots", "robots")],
     "obstacles": [("id", "id"), ("label", "label"), ("position", "position"),
                   ("confidence", "confidence"), ("sightings", "sightings")],
     "openings": [("id", "id"), ("label", "label"), ("position", "position"), ("state", "state"),
@@ -90,17 +97,49 @@ VIEWS: dict[str, list[tuple[str, str]]] = {
 }
 
 
+def _dist(person: Any, victim: dict[str, Any]) -> float:
+    px, py = person.position_site[:2]
+    return math.dist((px, py), victim["position"][:2]) if victim.get("position") else math.inf
+
+
 def check_people(truth: Any, victims: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """For each person of the scene: the nearest reported victim and whether it is close enough."""
+    """For each person of the scene, the confirmed victim matched to it one-to-one (nearest
+    first, within ``FOUND_WITHIN_M``): one victim between two people finds one of them."""
+    confirmed = [v for v in victims if v.get("state", "confirmed") == "confirmed"]
+    cost = np.array([[_dist(p, v) for v in confirmed] for p in truth.people]).reshape(
+        len(truth.people), len(confirmed))
+    match: dict[int, int] = {}
+    if cost.size:
+        rows, cols = linear_sum_assignment(np.where(cost <= FOUND_WITHIN_M, cost, 1e6))
+        match = {int(r): int(c) for r, c in zip(rows, cols, strict=True) if cost[r, c] <= FOUND_WITHIN_M}
     out = []
-    for person in truth.people:
-        px, py = person.position_site[:2]
-        best = min((math.dist((px, py), v["position"][:2]) for v in victims if v.get("position")),
-                   default=math.inf)
+    for i, person in enumerate(truth.people):
+        best = min((_dist(person, v) for v in victims), default=math.inf)
         out.append({"person": person.id, "pose": person.pose, "position": list(person.position_site),
+                    "victim": confirmed[match[i]]["id"] if i in match else None,
                     "nearest_victim_m": None if math.isinf(best) else round(best, 2),
-                    "found": best <= FOUND_WITHIN_M})
+                    "found": i in match})
     return out
+
+
+def false_victims(truth: Any, victims: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Confirmed victims farther than ``FOUND_WITHIN_M`` from every person of the scene."""
+    return [v for v in victims if v.get("state", "confirmed") == "confirmed"
+            and min((_dist(p, v) for p in truth.people), default=math.inf) > FOUND_WITHIN_M]
+
+
+def precision(victims: list[dict[str, Any]], false: list[dict[str, Any]]) -> float | None:
+    """Share of confirmed victims that are true; None when none is confirmed."""
+    n = sum(v.get("state", "confirmed") == "confirmed" for v in victims)
+    return None if n == 0 else round((n - len(false)) / n, 3)
+
+
+def _evidence(v: dict[str, Any]) -> str:
+    e = v.get("evidence") or {}
+    return (f"{'+'.join(e.get('sources', [])) or '-'}, {e.get('person_sightings', '?')}/"
+            f"{e.get('sightings', '?')} scans person, {e.get('viewpoints', '?')} viewpoints, "
+            f"shape {e.get('shape') or '-'}, detector {e.get('detector_label') or '-'}"
+            + (f" {e['detector_score']:.2f}" if e.get("detector_score") is not None else ""))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -177,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
             data = query(session, keys.center(name) + "?limit=1000") or {"items": []}
             result[name] = data.get("items", [])
         result["people_check"] = check_people(truth, result["victims"])
+        result["false_victims"] = false_victims(truth, result["victims"])
+        result["precision"] = precision(result["victims"], result["false_victims"])
+        result["recall"] = round(sum(c["found"] for c in result["people_check"]) / len(truth.people), 3) \
+            if truth.people else None
         result["elapsed_s"] = round(time.monotonic() - t0, 1)
         result["replay_exit_code"] = replay.last_rc
     finally:
@@ -185,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
         sup.stop()
         log.close()
     found = all(c["found"] for c in result.get("people_check", [])) and bool(truth.people)
-    result["ok"] = found
+    prec = result.get("precision")
+    ok = found and prec is not None and prec >= MIN_PRECISION
+    result["ok"] = ok
     if args.json:
         print(json.dumps(result, indent=2, default=str))
     else:
@@ -194,11 +239,15 @@ def main(argv: list[str] | None = None) -> int:
             print(table(name, result.get(name, []), cols) + "\n")
         print("Check against the scene's ground truth:")
         for c in result.get("people_check", []):
-            mark = "found" if c["found"] else "MISSED"
-            print(f"  {c['person']:<12} {c['pose']:<9} at {_fmt_pos(c['position'])}: {mark} "
-                  f"(nearest victim {c['nearest_victim_m']} m)")
-        print(f"\n{'OK' if found else 'FAILED'}: {sum(c['found'] for c in result.get('people_check', []))}"
-              f" of {len(truth.people)} people reported, in {result.get('elapsed_s')} s")
-    if not args.state_dir and found:
+            mark = f"confirmed as victim #{c['victim']}" if c["found"] else "MISSED"
+            print(f"  {c['person']:<18} {c['pose']:<9} at {_fmt_pos(c['position'])}: {mark} "
+                  f"(nearest victim of any state {c['nearest_victim_m']} m)")
+        for v in result.get("false_victims", []):
+            print(f"  FALSE VICTIM #{v['id']} at {_fmt_pos(v.get('position'))}: {_evidence(v)}")
+        n_ok = sum(c["found"] for c in result.get("people_check", []))
+        print(f"\n{'OK' if ok else 'FAILED'}: {n_ok} of {len(truth.people)} people confirmed, "
+              f"precision {prec if prec is not None else '-'} (at least {MIN_PRECISION} needed), "
+              f"in {result.get('elapsed_s')} s")
+    if not args.state_dir and ok:
         shutil.rmtree(state, ignore_errors=True)
-    return 0 if found else 1
+    return 0 if ok else 1

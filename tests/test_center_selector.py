@@ -79,3 +79,13 @@ def test_only_seconds_ago_make_a_selector_move_with_the_clock() -> None:
     assert moves_with_clock({"since": "600"}) and moves_with_clock({"until": " 0 ", "kind": "x"})
     assert not moves_with_clock({"since": "2024-05-01T12:00:00Z", "limit": "5"})
     assert not moves_with_clock({})
+
+
+def test_state_is_checked_against_the_states_a_query_knows() -> None:
+    from common.messages import VICTIM_STATES
+    states = frozenset(VICTIM_STATES)
+    assert parse_selector({"state": "confirmed"}, key="k", states=states).state == "confirmed"
+    with pytest.raises(QueryError, match="state='maybe'"):
+        parse_selector({"state": "maybe"}, key="k", states=states)
+    with pytest.raises(QueryError, match="unknown parameter"):
+        parse_selector({"state": "confirmed"}, key="k", allowed=PARAMETERS - {"state"})

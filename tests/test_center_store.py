@@ -353,3 +353,60 @@ def test_geo_origin_parsing_and_round_trip() -> None:
         GeoOrigin.parse("47.5")
     with pytest.raises(ValueError, match="not a latitude"):
         GeoOrigin(95.0, 0.0)
+
+
+def victim(state: str, pos: tuple[float, float, float], *, run: str = "run1", track: int = 1,
+           robot: str = "r1", stamp: float = T0, image: bytes | None = None, score: float = 0.0) -> Report:
+    """A victim report as fusion sends it: ``<robot>:<run>:victim:<n>`` id, a track, a state."""
+    from common.messages import VictimEvidence
+    global _n
+    _n += 1
+    return report(pos=pos, robot=robot, rid=f"{robot}:{run}:victim:{_n}", stamp=stamp, state=state,
+                  track_id=track, image=image,
+                  evidence=VictimEvidence(sources=["lidar3d"], sightings=12, person_sightings=10,
+                                          viewpoints=2, shape="person", image_score=score))
+
+
+def test_victim_states_follow_their_tracks_with_incidents(store: Store) -> None:
+    store.ingest([victim("candidate", (5.0, 0.0, 0.5), track=1),
+                  victim("candidate", (12.0, 0.0, 0.5), track=2)], now=T0)
+    # the track drifts 1.4 m (beyond merge_m): still the same victim, now confirmed
+    store.ingest([victim("confirmed", (6.4, 0.0, 0.5), track=1, stamp=T0 + 5),
+                  victim("withdrawn", (12.0, 0.2, 0.5), track=2, stamp=T0 + 5)], now=T0 + 5)
+    by_x = {round(v["position"][0]): v for v in store.objects("victims", q())}
+    assert len(by_x) == 2
+    assert by_x[6]["state"] == "confirmed" and by_x[12]["state"] == "withdrawn"
+    assert by_x[6]["evidence"]["viewpoints"] == 2 and by_x[6]["evidence"]["shape"] == "person"
+    assert [v["state"] for v in store.objects("victims", q(state="confirmed"))] == ["confirmed"]
+    assert [v["state"] for v in store.objects("victims", q(state="withdrawn"))] == ["withdrawn"]
+    assert store.objects("victims", q(state="candidate")) == []
+    kinds = [i["kind"] for i in store.incidents(q())]
+    assert kinds.count("victim_confirmed") == 1 and kinds.count("victim_withdrawn") == 1
+    # a second robot's candidate does not lower a confirmed victim; one's withdrawal does not
+    # withdraw what another track confirmed
+    store.ingest([victim("withdrawn", (6.4, 0.1, 0.5), robot="r2", run="run9", track=4)], now=T0 + 6)
+    assert {v["state"] for v in store.objects("victims", q()) if round(v["position"][0]) == 6} == {"confirmed"}
+    # a late, older report of a track does not undo its newer state
+    store.ingest([victim("candidate", (6.4, 0.0, 0.5), track=1, stamp=T0 + 1)], now=T0 + 7)
+    assert {v["state"] for v in store.objects("victims", q(state="confirmed"))} == {"confirmed"}
+
+
+def test_a_victim_keeps_one_picture_the_best(store: Store) -> None:
+    first = store.ingest([victim("candidate", (5.0, 0.0, 0.5), image=b"\xff\xd8small", score=100.0)],
+                         now=T0)[0]
+    assert first.object_id is not None
+    store.ingest([victim("confirmed", (5.1, 0.0, 0.5), image=b"\xff\xd8better", score=900.0),
+                  victim("confirmed", (5.1, 0.0, 0.5), image=b"\xff\xd8worse", score=50.0)], now=T0 + 1)
+    assert store.victim_image(first.object_id) == b"\xff\xd8better"
+    (v,) = store.objects("victims", q())
+    assert v["image"] is True
+    assert store.victim_image(first.object_id + 100) is None
+    stored = store._reader().execute("SELECT count(*) FROM victim_images").fetchone()[0]
+    assert stored == 1
+
+
+def test_a_victim_state_must_be_known_and_its_picture_small() -> None:
+    with pytest.raises(ValueError, match="state"):
+        victim("maybe", (1.0, 1.0, 0.0))
+    with pytest.raises(ValueError, match="at most"):
+        victim("candidate", (1.0, 1.0, 0.0), image=b"x" * (31 * 1024))

@@ -301,3 +301,37 @@ def test_center_killed_mid_stream_loses_and_duplicates_nothing(procs: Callable[.
         assert "uplink" in robot_state(s, "r1")["services"]
     assert stored_ids(db) == set(stream.ids)
     assert total_sightings(db) == 1000, "each report merged exactly once"
+
+
+def test_victims_reply_states_evidence_and_pictures(server: Any, capsys: pytest.CaptureFixture[str]) -> None:
+    import cv2
+    import numpy as np
+
+    from common.messages import VictimEvidence
+    port, _, s = server
+    ok, jpeg = cv2.imencode(".jpg", np.full((40, 20, 3), 120, np.uint8))
+    assert ok
+    for i, (state, image) in enumerate([("confirmed", jpeg.tobytes()), ("candidate", None),
+                                        ("withdrawn", None)]):
+        r = Report(header=Header(stamp=time.time(), robot_id="r3"), report_id=f"r3:run:victim:{i}",
+                   kind="victim", position_site=(5.0 * i, 0.0, 0.5), track_id=i, state=state, image=image,
+                   evidence=VictimEvidence(sources=["camera", "lidar3d"], sightings=9, person_sightings=8,
+                                           camera_agreements=3, viewpoints=2, shape="person",
+                                           detector_label="person", detector_score=0.8, image_score=5.0))
+        assert ingest(s, encode(r), robot="r3")[0].value is not None
+    every = reply_json(s, "sar/center/victims")["items"]
+    assert sorted(v["state"] for v in every) == ["candidate", "confirmed", "withdrawn"]
+    (sure,) = reply_json(s, "sar/center/victims?state=confirmed")["items"]
+    assert sure["image"] is True and sure["evidence"]["detector_label"] == "person"
+    assert all(v["image"] is False for v in every if v["id"] != sure["id"])
+    (pic,) = get(s, f"sar/center/victims/{sure['id']}/image", timeout=5)
+    assert pic.key == f"sar/center/victims/{sure['id']}/image" and pic.encoding == "image/jpeg"
+    assert pic.payload == jpeg.tobytes()
+    other = next(v["id"] for v in every if v["id"] != sure["id"])
+    assert "no picture" in error_of(get(s, f"sar/center/victims/{other}/image", timeout=5))
+    assert "a number" in error_of(get(s, "sar/center/victims/abc/image", timeout=5))
+    assert "state='maybe'" in error_of(get(s, "sar/center/victims?state=maybe", timeout=5))
+    assert "unknown parameter" in error_of(get(s, "sar/center/obstacles?state=confirmed", timeout=5))
+    assert query_cli(["sar/center/victims", "--connect", endpoint(port)]) == 0
+    out = capsys.readouterr().out
+    assert "state" in out and "confirmed" in out and "withdrawn" in out

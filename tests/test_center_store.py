@@ -385,7 +385,8 @@ def test_victim_states_follow_their_tracks_with_incidents(store: Store) -> None:
     # a second robot's candidate does not lower a confirmed victim; one's withdrawal does not
     # withdraw what another track confirmed
     store.ingest([victim("withdrawn", (6.4, 0.1, 0.5), robot="r2", run="run9", track=4)], now=T0 + 6)
-    assert {v["state"] for v in store.objects("victims", q()) if round(v["position"][0]) == 6} == {"confirmed"}
+    near = [v["state"] for v in store.objects("victims", q()) if round(v["position"][0]) == 6]
+    assert set(near) == {"confirmed"}
     # a late, older report of a track does not undo its newer state
     store.ingest([victim("candidate", (6.4, 0.0, 0.5), track=1, stamp=T0 + 1)], now=T0 + 7)
     assert {v["state"] for v in store.objects("victims", q(state="confirmed"))} == {"confirmed"}

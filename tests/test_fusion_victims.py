@@ -101,7 +101,8 @@ def test_a_candidate_contradicted_by_recent_views_is_withdrawn_but_a_confirmed_o
     sure = VictimMap(P)
     got = states(sure, [[seen(8.0, 0.0, camera=True)] for _ in range(P.min_hits)])
     assert got[-1] == "confirmed"
-    got = states(sure, [[seen(8.0, 0.1, person=False, shape="obstacle")] for _ in range(3 * P.withdraw_window)])
+    got = states(sure, [[seen(8.0, 0.1, person=False, shape="obstacle")]
+                        for _ in range(3 * P.withdraw_window)])
     assert set(got) == {"confirmed"}
 
 

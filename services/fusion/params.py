@@ -182,7 +182,7 @@ class FusionParams(BaseModel):
     confirm_camera_hits: int = Field(
         default=2, ge=1, description="confirmed by this many scans with a person box a cluster agrees with")
     confirm_scans: int = Field(
-        default=10, ge=1,
+        default=6, ge=1,
         description="or by this many person-shaped sightings from confirm_viewpoints places")
     confirm_viewpoints: int = Field(
         default=2, ge=1, description="distinct viewpoints for a LiDAR-only confirmation")
@@ -193,12 +193,14 @@ class FusionParams(BaseModel):
         description="a usable camera this sure to box a person there that boxes none contradicts")
     close_range: float = Field(
         default=10.0, gt=0, description="a LiDAR view this near shows a standing person's full height, m")
+    lying_close_range: float = Field(
+        default=5.0, gt=0, description="a LiDAR-only lying shape is confirmed only once seen this near, m")
     standing_min_height: float = Field(
         default=1.3, gt=0, description="a near LiDAR-only standing shape lower than this is no person, m")
     withdraw_window: int = Field(
         default=15, ge=2, le=256, description="a candidate is judged on its last this many sightings")
     withdraw_person_share: float = Field(
-        default=0.3, ge=0, lt=1, description="withdrawn when the recent person share falls below this")
+        default=0.2, ge=0, lt=1, description="withdrawn when the recent person share falls below this")
     outdoor_labels: list[str] = Field(
         default_factory=lambda: ["vehicle", "cyclist", "car", "truck", "bus", "train", "bicycle",
                                  "motorbike", "motorcycle", "aeroplane", "airplane", "boat"],

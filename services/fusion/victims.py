@@ -151,7 +151,8 @@ class VictimTrack:
         ``withdraw_person_share`` of all. Confirmed needs ``confirm_person_share`` of them and
         either ``confirm_camera_hits`` person boxes a cluster agrees with, or
         ``confirm_scans`` person sightings from ``confirm_viewpoints`` places, one of them
-        within ``close_range`` (far scans are sparse: a cabinet looks a person there). Withdrawn: the
+        within ``close_range`` (``lying_close_range`` for a lying shape: far scans are sparse,
+        a cabinet looks a person there and one or two rings on a pile look a body). Withdrawn: the
         last ``withdraw_window`` sightings saw a person less than ``withdraw_person_share``
         of the time; a withdrawn one returns only confirmed, and a confirmed one stays (a
         body seen from beside it, half out of view, no longer looks like one).
@@ -166,8 +167,9 @@ class VictimTrack:
         if self.person < params.min_hits or self.share() < params.withdraw_person_share:
             return self.reported if self.reported == "withdrawn" else None
         consistent = self.share() >= params.confirm_person_share
+        near = params.lying_close_range if self.shape == "person_lying" else params.close_range
         by_lidar = (self.person >= params.confirm_scans and len(self.viewpoints) >= params.confirm_viewpoints
-                    and self.nearest_m is not None and self.nearest_m <= params.close_range)
+                    and self.nearest_m is not None and self.nearest_m <= near)
         if consistent and (camera_sure or by_lidar):
             return "confirmed"
         return "withdrawn" if self.reported == "withdrawn" else "candidate"

@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--speed", type=float, default=1.0, help="replay speed (1 = real time)")
     p.add_argument("--robot-id", default=DEFAULT_ROBOT_ID)
     p.add_argument("--state-dir", type=Path, help="keep databases and logs here (default: a temp dir)")
-    p.add_argument("--timeout", type=float, default=110.0, help="give up after S seconds")
+    p.add_argument("--timeout", type=float, default=180.0, help="give up after S seconds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     args = p.parse_args(argv)
 

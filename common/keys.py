@@ -26,6 +26,7 @@ from common.messages import (
     PointCloud,
     Report,
     ServiceStats,
+    StoreChanged,
     TraversabilityGrid,
 )
 
@@ -147,6 +148,8 @@ REPORT = Topic("sar/{robot}/report/{kind}", Report, "fusion → uplink",
                "victim, obstacle, inaccessible, opening or hazard report", qos="events")
 STATS = Topic("sar/{robot}/stats/{service}", ServiceStats, "every service (queryable)",
               "counters and timings")
+CENTER_EVENTS = Topic("sar/center/events", StoreChanged, "center",
+                      "published after each commit that changed the store", qos="events")
 
 
 # --- robot-side keys -----------------------------------------------------------------
@@ -275,6 +278,7 @@ KEY_TABLE: tuple[tuple[str, str, str, str], ...] = (
     ("sar/center/alive/{service}", "liveliness token", "center services", "present while they run"),
     ("sar/center/service/{service}/stats", "ServiceStats", "center services (queryable)",
      "counters and timings"),
+    CENTER_EVENTS.row(),
     *(
         (f"sar/center/{name}", "JSON", "center (queryable)", f"control-center query: {name}")
         for name in CENTER_QUERIES

@@ -495,6 +495,18 @@ class IngestAck(Message):
     duplicate: bool = False
 
 
+class StoreChanged(Message):
+    """The center's store committed: sent after each commit that changed what queries answer,
+    so a screen re-reads at once instead of polling (the store's ``generation`` counts commits)."""
+
+    generation: int = Field(ge=0)
+    reports: int = Field(default=0, ge=0, description="new reports stored by this commit")
+    kinds: list[ReportKind] = Field(default_factory=list, description="their report kinds")
+    robots: list[str] = Field(default_factory=list, description="robots they came from, or "
+                              "whose online state changed")
+    incidents: list[str] = Field(default_factory=list, description="robot_online / robot_offline")
+
+
 # --- runtime -------------------------------------------------------------------------
 
 

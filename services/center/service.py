@@ -38,7 +38,7 @@ from common import keys
 from common import log as logs
 from common.codec import DecodeError, decode, encode, encoding_of
 from common.config import NodeSettings
-from common.messages import REPORT_KINDS, Header, IngestAck, Report
+from common.messages import REPORT_KINDS, Header, IngestAck, Report, StoreChanged
 from common.node import BatchQueryable, IncomingQuery, Node
 from services.center.cache import Encoded, ReplyCache
 from services.center.geo import GeoOrigin
@@ -162,6 +162,7 @@ class Center:
         self._due: dict[str, float] = {}
         self._live_lock = threading.Lock()
         self._replies = ReplyCache(int(settings.reply_cache_mb * 2**20))
+        self.events = node.publisher(keys.CENTER_EVENTS)
         writer = node.serial()  # the store's one writer: ingest and liveliness updates
         self.ingest: BatchQueryable = node.batch_queryable(
             keys.center_ingest("*"), self._ingest, max_batch=settings.max_batch,
@@ -208,6 +209,11 @@ class Center:
                     report_id=report.report_id, stored=True, duplicate=res.duplicate)
                 q.reply(q.key, encode(ack), ACK_ENCODING)
                 self.node.count("duplicates" if res.duplicate else "stored")
+        new = [r for (_, r), res in zip(reports, results, strict=True)
+               if isinstance(res, Ingested) and not res.duplicate]
+        if new:
+            self._changed(reports=len(new), kinds=sorted({r.kind for r in new}),
+                          robots=sorted({r.header.robot_id for r in new}))
 
     def _ingest_alone(self, report: Report) -> Ingested | str:
         try:
@@ -254,6 +260,11 @@ class Center:
                                   suppressed=suppressed)
         q.reply_err(reason)
 
+    def _changed(self, **what: Any) -> None:
+        """Tell watchers (the dashboard) that the store committed: they re-read at once."""
+        self.events.put(StoreChanged(header=self.node.header(time.time(), frame_id="center"),
+                                     generation=self.store.generation, **what))
+
     # --- liveliness -------------------------------------------------------------------
 
     def _on_alive(self, key: str, alive: bool) -> None:
@@ -280,8 +291,11 @@ class Center:
                 del self._due[r]
         for robot, services in snapshot.items():
             try:
-                for kind in self.store.set_services(robot, services):
+                incidents = self.store.set_services(robot, services)
+                for kind in incidents:
                     self.node.log.info(kind, robot=robot, services=",".join(sorted(services)))
+                if incidents:
+                    self._changed(robots=[robot], incidents=incidents)
             except sqlite3.Error as exc:  # retried with the next liveliness change
                 self.node.log.error("liveliness_store_failed", robot=robot, error=str(exc))
 

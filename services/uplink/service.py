@@ -28,6 +28,7 @@ import heapq
 import threading
 import time
 from collections import deque
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Literal
 
@@ -93,6 +94,26 @@ class _Item:
         self.seq, self.report_id, self.payload, self.backoff = seq, report_id, payload, backoff
 
 
+class _Backlog(Mapping[str, float]):
+    """``outbox_pending`` for the stats: reports taken but not acked yet (queued to store,
+    waiting, refused for now, or in flight), read live at each stats query."""
+
+    def __init__(self, uplink: Uplink) -> None:
+        self._uplink = uplink
+
+    def __getitem__(self, name: str) -> float:
+        if name != "outbox_pending":
+            raise KeyError(name)
+        u = self._uplink
+        return float(len(u._incoming) + len(u._ready) + len(u._later) + u._in_flight)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(("outbox_pending",))
+
+    def __len__(self) -> int:
+        return 1
+
+
 class Uplink:
     """Subscription, writer and senders on a node's session; :meth:`close` stops them."""
 
@@ -118,6 +139,7 @@ class Uplink:
             self._ready.append(self._item(seq, report_id, None))
         if self._ready:
             self.log.info("resuming", pending=len(self._ready))
+        node.metrics.include(_Backlog(self))
         self._writer = threading.Thread(target=self._write_loop, name="uplink-writer")
         # Senders may be waiting on an ack at shutdown: they are not waited for (the report
         # stays pending and is sent again on the next start; the center deduplicates).

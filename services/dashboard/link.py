@@ -88,8 +88,10 @@ class CenterLink:
     def image(self, victim: str) -> Answer:
         """A victim's evidence JPEG, when the center holds one."""
         answer = self.query(keys.center("victims", victim, "image"))
-        if answer.status == 503:
+        if answer.status == 503:  # no queryable answered
             return _error(404, f"the control center has no image of victim {victim}")
+        if answer.status == 400:  # the center's error reply (unknown victim, no image)
+            return Answer(404, answer.body, answer.media_type)
         if answer.status == 200 and not answer.body.startswith(b"\xff\xd8"):
             return _error(502, f"the image of victim {victim} is not a JPEG")
         return Answer(answer.status, answer.body, "image/jpeg" if answer.status == 200

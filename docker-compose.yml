@@ -1,5 +1,5 @@
 # sarbot in containers: one image (deploy/Dockerfile), two sides.
-#   server:     docker compose --profile server up -d
+#   server:     DASHBOARD_TOKEN=... docker compose --profile server up -d   (page: https://127.0.0.1:8080/)
 #   each robot: ROBOT_ID=r1 SERVER_ENDPOINT=tls/sar.example.org:7447 docker compose --profile robot up -d
 # Both sides connect through the secured link: make the bundle first with
 # `sarbot certs --out secrets --robots r1 --server-host sar.example.org --mount-dir /etc/sarbot/secure`.
@@ -197,6 +197,30 @@ services:
     healthcheck:
       <<: *health
       test: [CMD, sarbot, get, sar/center/service/center/stats, --timeout, "2"]
+
+  dashboard:
+    <<: *sarbot
+    profiles: [server]
+    # The commander's page and /metrics. Inside the container it must listen on every
+    # interface, so it refuses to start without DASHBOARD_TOKEN (8+ characters); the port is
+    # published on the host's loopback unless DASHBOARD_BIND says otherwise, over TLS with
+    # the server's certificate from the bundle.
+    command: [run, dashboard]
+    environment:
+      SARBOT_CONNECT: tcp/server-router:7448
+      SARBOT_ZENOH_CONFIG: /etc/sarbot/secure/center-service.json5
+      SARBOT_HOST: 0.0.0.0
+      SARBOT_PORT: "8080"
+      SARBOT_TOKEN: ${DASHBOARD_TOKEN:-}
+      SARBOT_TLS_CERT: /etc/sarbot/secure/server.pem
+      SARBOT_TLS_KEY: /etc/sarbot/secure/server.key
+    ports: ["${DASHBOARD_BIND:-127.0.0.1}:${DASHBOARD_PORT:-8080}:8080"]
+    volumes: [*server-secrets]
+    depends_on:
+      server-router: { condition: service_started }
+    healthcheck:
+      <<: *health
+      test: [CMD, sarbot, get, sar/center/service/dashboard/stats, --timeout, "2"]
 
 volumes:
   outbox:

@@ -22,9 +22,15 @@ def test_loopback(host: str, loopback: bool) -> None:
 def test_bound_elsewhere_it_needs_credentials() -> None:
     with pytest.raises(ConfigError, match="set a token or a user and password"):
         DashboardSettings.build({"host": "0.0.0.0"})
-    assert DashboardSettings.build({"host": "0.0.0.0", "token": "t0ken"}).token is not None
-    assert DashboardSettings.build({"host": "0.0.0.0", "user": "cmd", "password": "pw"}).user == "cmd"
+    assert DashboardSettings.build({"host": "0.0.0.0", "token": "t0ken-long"}).token is not None
+    assert DashboardSettings.build({"host": "0.0.0.0", "user": "cmd", "password": "pw-1"}).user == "cmd"
     assert DashboardSettings.build({}).host == "127.0.0.1"  # loopback by default
+
+
+def test_an_empty_or_short_token_is_no_credential() -> None:
+    for token in ("", "short"):
+        with pytest.raises(ConfigError, match="at least 8 characters"):
+            DashboardSettings.build({"host": "0.0.0.0", "token": token})
 
 
 def test_half_given_credentials_or_tls_are_refused() -> None:

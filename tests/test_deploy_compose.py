@@ -18,10 +18,11 @@ from tests.helpers import REPO
 COMPOSE_FILE = REPO / "docker-compose.yml"
 ROBOT = {"robot-router", "replay", "lidar", "vision", "fusion", "uplink"}
 DRIVERS = {"camera", "lidar3d", "lidar2d", "odom"}
-SERVER = {"server-router", "center"}
+SERVER = {"server-router", "center", "dashboard"}
 #: Variables the file reads; the tests set them explicitly, never from the caller's shell.
 VARIABLES = ("ROBOT_ID", "SERVER_ENDPOINT", "SARBOT_IMAGE", "SARBOT_SECRETS", "RECORDINGS",
-             "REPLAY_SOURCE", "ROBOT_CONFIG", "SERVER_TLS_PORT", "COMPOSE_PROFILES", "COMPOSE_FILE")
+             "REPLAY_SOURCE", "ROBOT_CONFIG", "SERVER_TLS_PORT", "COMPOSE_PROFILES", "COMPOSE_FILE",
+             "DASHBOARD_TOKEN", "DASHBOARD_BIND", "DASHBOARD_PORT")
 
 
 def compose_binary() -> str:
@@ -135,6 +136,28 @@ def test_server_side_publishes_only_the_tls_port() -> None:
     assert center["environment"]["SARBOT_ZENOH_CONFIG"] == "/etc/sarbot/secure/center-service.json5"
     assert stats_key(router) == "sar/center/service/router/stats"
     assert stats_key(center) == "sar/center/service/center/stats"
+
+
+def test_dashboard_is_on_the_server_side_behind_a_token_and_tls() -> None:
+    dashboard = compose_config("server", DASHBOARD_TOKEN="a-long-token")["services"]["dashboard"]
+    env = dashboard["environment"]
+    assert dashboard["command"] == ["run", "dashboard"]
+    assert env["SARBOT_CONNECT"] == "tcp/server-router:7448"
+    assert env["SARBOT_ZENOH_CONFIG"] == "/etc/sarbot/secure/center-service.json5"
+    assert env["SARBOT_TOKEN"] == "a-long-token"
+    assert env["SARBOT_TLS_CERT"].startswith("/etc/sarbot/secure/")
+    assert env["SARBOT_TLS_KEY"].startswith("/etc/sarbot/secure/")
+    # published on the host's loopback unless told otherwise
+    assert [(p["host_ip"], p["published"], p["target"]) for p in dashboard["ports"]] == [
+        ("127.0.0.1", "8080", 8080)]
+    assert stats_key(dashboard) == "sar/center/service/dashboard/stats"
+    # without a token the container's settings are refused (it listens on 0.0.0.0 inside)
+    from common.config import ConfigError
+    from services.dashboard.service import DashboardSettings
+
+    unset = compose_config("server")["services"]["dashboard"]["environment"]
+    with pytest.raises(ConfigError, match="at least 8 characters"):
+        DashboardSettings.build({"host": unset["SARBOT_HOST"], "token": unset["SARBOT_TOKEN"]})
 
 
 def test_every_service_restarts_and_is_health_checked() -> None:

@@ -74,7 +74,11 @@ def test_plan_puts_routers_first_and_wires_endpoints(tmp_path: Path) -> None:
     assert "tcp/127.0.0.1:17001" in lidar.argv
     center = next(sp for sp in specs if sp.name == "center")
     assert str(tmp_path / "center.sqlite") in center.argv
-    assert [sp.name for sp in plan("server", s, None)] == ["server-router", "center"]
+    assert [sp.name for sp in plan("server", s, None)] == ["server-router", "center", "dashboard"]
+    dashboard = next(sp for sp in specs if sp.name == "dashboard")
+    assert "tcp/127.0.0.1:17002" in dashboard.argv and "8080" in dashboard.argv
+    assert "dashboard" not in {sp.name for sp in plan("all", s.model_copy(update={"dashboard": False}),
+                                                    None)}
     no_replay = UpSettings.build({"source": None})
     assert {"camera", "lidar3d", "lidar2d", "odom"} <= {sp.name for sp in plan("robot", no_replay, None)}
 

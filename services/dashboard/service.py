@@ -22,6 +22,8 @@ from common.node import Node
 from services.dashboard.app import build_app
 from services.dashboard.link import CenterLink
 
+#: Shortest token accepted (an empty SARBOT_TOKEN must not pass for a credential).
+MIN_SECRET = 8
 #: How long shutdown waits for uvicorn to close its connections (SSE streams included).
 STOP_TIMEOUT_S = 3.0
 
@@ -53,6 +55,10 @@ class DashboardSettings(NodeSettings):
 
     @model_validator(mode="after")
     def _safe(self) -> DashboardSettings:
+        if self.token is not None and len(self.token.get_secret_value()) < MIN_SECRET:
+            raise ValueError(f"token: at least {MIN_SECRET} characters")
+        if self.password is not None and len(self.password.get_secret_value()) < 4:
+            raise ValueError("password: at least 4 characters")
         if (self.user is None) != (self.password is None):
             raise ValueError("give both user and password (HTTP Basic), or neither")
         if (self.tls_cert is None) != (self.tls_key is None):

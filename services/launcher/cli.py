@@ -47,6 +47,9 @@ class UpSettings(NodeSettings):
         description="perception services of the robot side")
     server_services: Annotated[list[str], NoDecode] = Field(
         default_factory=lambda: ["center"], description="services of the server side")
+    dashboard: bool = Field(default=True, description="run the dashboard on the server side")
+    dashboard_port: int = Field(default=8080, ge=1, le=65535,
+                                description="the dashboard's port (on 127.0.0.1 unless configured)")
     state_dir: Path = Field(default=Path(".sarbot"), description="databases and outboxes")
     status_every: float = Field(default=0.0, ge=0, description="print a status table every S s (0: off)")
 
@@ -69,6 +72,9 @@ def plan(side: Side, s: UpSettings, config: Path | None) -> list[Spec]:
         for name in s.server_services:
             specs.append(Spec(name, [*py, f"services.{name}", *common, "--connect", server_ep,
                                      *_state_args(name, s)]))
+        if s.dashboard:
+            specs.append(Spec("dashboard", [*py, "services.dashboard", *common, "--connect",
+                                            server_ep, "--port", str(s.dashboard_port)]))
     if side in ("robot", "all"):
         upstream = s.server_endpoint or server_ep
         specs.append(Spec("robot-router", [*py, "services.router", *common, "--listen", robot_ep,

@@ -7,6 +7,7 @@ Every process listens on 127.0.0.1 at a free port and is killed at teardown (``p
 from __future__ import annotations
 
 import base64
+import contextlib
 import http.client
 import json
 import queue
@@ -27,18 +28,10 @@ import zenoh
 from common import keys
 from common.messages import Header, Report
 from common.net import free_port
-from tests.helpers import REPO, Proc, endpoint, python, wait_for
+from tests.helpers import REPO, Proc, endpoint, python
 from tests.site_store import deliver, site_reports
 
 pytestmark = pytest.mark.slow
-
-
-def start_stack(procs: Callable[..., Proc], port: int, db: Path, *dashboard: str) -> int:
-    """Router, center and dashboard; returns the dashboard's HTTP port."""
-    procs(python("services.router", "--listen", endpoint(port))).wait_line("listening")
-    procs(python("services.center", "--connect", endpoint(port), "--db-path", str(db),
-                 "--liveliness-debounce-s", "0.1")).wait_line("center_ready")
-    return start_dashboard(procs, port, *dashboard)
 
 
 def start_dashboard(procs: Callable[..., Proc], port: int, *extra: str) -> int:
@@ -73,10 +66,8 @@ class EventStream:
         assert self.hello.wait(10), "no hello event"
 
     def _read(self) -> None:
-        try:
+        with contextlib.suppress(OSError, AttributeError, ValueError):  # closed by the test
             self._lines()
-        except (OSError, AttributeError, ValueError):  # closed by the test
-            pass
 
     def _lines(self) -> None:
         kind = None

@@ -24,7 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "models": ("services.vision.models:main", "install / verify the detector model"),
     "eval": ("services.cli.main:evaluate", "accuracy: sarbot eval lidar|vision|fusion|scenarios|floor"),
     "query": ("services.center.cli:main", "query the control center (table or --json)"),
-    "dashboard": ("services.dashboard.service:main", "the commander's web page and /metrics (127.0.0.1:8080)"),
+    "dashboard": ("services.dashboard.service:main", "the commander's web page and /metrics"),
     "outbox": ("services.uplink.cli:main", "pending and delivered reports of the uplink"),
     "up": ("services.launcher.cli:main", "start every service of robot|server|all"),
     "demo": ("services.launcher.demo:main", "the main job: everything locally on the synthetic site"),

@@ -103,6 +103,14 @@ def check_people(truth: Any, victims: list[dict[str, Any]]) -> list[dict[str, An
     return out
 
 
+def keep_serving(sup: Supervisor, stop: threading.Event, url: str) -> None:
+    """``--dashboard``: everything keeps running (the replay has ended) until Ctrl-C."""
+    print(f"\nThe dashboard: {url}  (the server side keeps running; Ctrl-C stops it)", flush=True)
+    while not stop.wait(0.5):
+        sup.poll()
+    sup.stop()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sarbot demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -113,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--state-dir", type=Path, help="keep databases and logs here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=110.0, help="give up after S seconds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--dashboard", action="store_true",
+                   help="keep the server side and the dashboard running after the replay (Ctrl-C ends)")
+    p.add_argument("--dashboard-port", type=int, default=8080, help="the dashboard's port on 127.0.0.1")
     args = p.parse_args(argv)
 
     from services.sim.render import Simulator
@@ -131,6 +142,7 @@ def main(argv: list[str] | None = None) -> int:
         "robot_id": args.robot_id, "robot_port": free_port(), "server_port": free_port(),
         "state_dir": state, "source": source, "log_level": "INFO",
         "replay_args": ["--speed", str(args.speed), "--no-progress"],
+        "dashboard": args.dashboard, "dashboard_port": args.dashboard_port,
     })
     log_path = state / "demo.log"
     log = log_path.open("w")
@@ -182,8 +194,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if session is not None:
             session.close()
-        sup.stop()
-        log.close()
+        if not args.dashboard or stop.is_set():
+            sup.stop()
+            log.close()
     found = all(c["found"] for c in result.get("people_check", [])) and bool(truth.people)
     result["ok"] = found
     if args.json:
@@ -199,6 +212,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"(nearest victim {c['nearest_victim_m']} m)")
         print(f"\n{'OK' if found else 'FAILED'}: {sum(c['found'] for c in result.get('people_check', []))}"
               f" of {len(truth.people)} people reported, in {result.get('elapsed_s')} s")
+    if args.dashboard and not stop.is_set():
+        keep_serving(sup, stop, f"http://127.0.0.1:{args.dashboard_port}/")
+        log.close()
     if not args.state_dir and found:
         shutil.rmtree(state, ignore_errors=True)
     return 0 if found else 1

@@ -98,18 +98,25 @@ class CenterLink:
                       else answer.media_type)
 
     def stats(self) -> Stats:
-        """Every service's stats (robots' and the center's), the center's own, its robots."""
-        found: list[tuple[str, ServiceStats]] = []
+        """Every service's stats (robots' and the center's), the center's own, its robots.
+
+        Each robot known to the center is also asked on its own key: behind the server's
+        access control a fleet-wide ``sar/*/stats/*`` does not reach the robots
+        (docs/deploy.md), ``sar/<robot>/stats/*`` does.
+        """
+        center = self._json(keys.center("stats"))
+        robots = list((self._json(keys.center("robots") + "?limit=10000") or {}).get("items", []))
+        found: dict[tuple[str, str], ServiceStats] = {}
         errors = 0
-        for expr in (keys.STATS.key(robot="*", service="*"), keys.center_stats("*")):
+        exprs = [keys.STATS.key(robot="*", service="*"), keys.center_stats("*")]
+        exprs += [keys.STATS.key(robot=r["robot"], service="*") for r in robots]
+        for expr in exprs:
             for r in self.node.get(expr, ServiceStats, timeout=self.stats_timeout_s):
                 if isinstance(r.value, ServiceStats) and r.key is not None:
-                    found.append((keys.parse(r.key).robot, r.value))
+                    found[(keys.parse(r.key).robot, r.value.service)] = r.value
                 else:
                     errors += 1
-        center = self._json(keys.center("stats"))
-        robots = self._json(keys.center("robots") + "?limit=10000")
-        return Stats(found, errors, center, list((robots or {}).get("items", [])))
+        return Stats([(robot, s) for (robot, _), s in found.items()], errors, center, robots)
 
     def _json(self, selector: str) -> dict[str, Any] | None:
         answer = self.query(selector)

@@ -149,7 +149,7 @@ REPORT = Topic("sar/{robot}/report/{kind}", Report, "fusion → uplink",
 STATS = Topic("sar/{robot}/stats/{service}", ServiceStats, "every service (queryable)",
               "counters and timings")
 CENTER_EVENTS = Topic("sar/center/events", StoreChanged, "center",
-                      "published after each commit that changed the store", qos="events")
+                      "what the center answers changed (a commit, a robot's path)", qos="events")
 
 
 # --- robot-side keys -----------------------------------------------------------------
@@ -229,6 +229,7 @@ def all_alive() -> str:
 
 CENTER_QUERIES = (
     "robots", "victims", "obstacles", "openings", "areas", "hazards", "incidents", "map", "stats",
+    "tracks",
 )
 
 

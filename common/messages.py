@@ -496,8 +496,9 @@ class IngestAck(Message):
 
 
 class StoreChanged(Message):
-    """The center's store committed: sent after each commit that changed what queries answer,
-    so a screen re-reads at once instead of polling (the store's ``generation`` counts commits)."""
+    """What the center answers changed: sent after each commit of its store (the store's
+    ``generation`` counts commits) and when a robot's path grew, so a screen re-reads at once
+    instead of polling."""
 
     generation: int = Field(ge=0)
     reports: int = Field(default=0, ge=0, description="new reports stored by this commit")
@@ -505,6 +506,8 @@ class StoreChanged(Message):
     robots: list[str] = Field(default_factory=list, description="robots they came from, or "
                               "whose online state changed")
     incidents: list[str] = Field(default_factory=list, description="robot_online / robot_offline")
+    moved: list[str] = Field(default_factory=list, description="robots whose path grew "
+                             "(sar/center/tracks)")
 
 
 # --- runtime -------------------------------------------------------------------------

@@ -21,7 +21,8 @@ import zenoh
 
 from common import keys
 from common.config import NodeSettings
-from common.messages import Header, Report
+from common.codec import encode
+from common.messages import Header, Odometry, Report
 from common.net import free_port
 from common.node import get, open_session
 from tests.helpers import CI, Proc, endpoint, python, wait_for
@@ -130,6 +131,21 @@ def test_victims_live_reports_and_filters(browser: Any, site: Site, tmp_path: Pa
     assert page.locator("#map .marker.obstacle").count() == 0
     page.select_option("#f-robot", "")
     wait_for(lambda: victim_rows.count() == site.people + 1, 5, "every victim again")
+
+    # a robot's odometry draws it and its path; it turns offline when its services go
+    token = site.session.liveliness().declare_token(keys.alive("r3", "odom"))
+    for i in range(6):
+        site.session.put(keys.odom("r3"), encode(Odometry(header=Header(stamp=100.0 + i, robot_id="r3"),
+                                                          x=2.0 + i, y=-4.0, yaw=0.0)))
+        time.sleep(0.05)
+    robot = page.locator('#map .marker.robot[data-id="r3"]')
+    wait_for(lambda: robot.count() == 1 and "online" in (robot.get_attribute("class") or ""), 5,
+             "robot r3 on the map, online")
+    wait_for(lambda: len((page.locator("#map polyline.path").first.get_attribute("points") or "")
+                         .split()) == 6, 5, "r3's path of 6 poses, 1 m apart")
+    token.undeclare()
+    wait_for(lambda: "offline" in (robot.get_attribute("class") or ""), 5, "r3 shown offline")
+    assert "offline" in (page.locator('#robots tr[data-robot="r3"]').get_attribute("class") or "")
 
     # details of a victim on click
     page.locator("#list-victim tbody tr").first.click()

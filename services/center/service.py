@@ -38,7 +38,7 @@ from common import keys
 from common import log as logs
 from common.codec import DecodeError, decode, encode, encoding_of
 from common.config import NodeSettings
-from common.messages import REPORT_KINDS, Header, IngestAck, Report, StoreChanged
+from common.messages import REPORT_KINDS, Header, IngestAck, Odometry, Report, StoreChanged
 from common.node import BatchQueryable, IncomingQuery, Node
 from services.center.cache import Encoded, ReplyCache
 from services.center.geo import GeoOrigin
@@ -47,6 +47,7 @@ from services.center.queries import compact
 from services.center.schema import INCIDENT_KINDS, OBJECT_QUERIES
 from services.center.selector import PARAMETERS, Selector, moves_with_clock, parse_selector
 from services.center.store import Store
+from services.center.tracks import Tracks
 
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
@@ -73,6 +74,8 @@ class CenterSettings(NodeSettings):
     liveliness_debounce_s: float = Field(
         default=0.3, ge=0, description="group token changes this long before recording them")
     query_workers: int = Field(default=2, ge=1, le=16, description="threads answering queries")
+    track_step_m: float = Field(default=0.5, gt=0, description="a robot's path keeps a point every S m")
+    track_points: int = Field(default=2000, ge=2, description="points kept of each robot's path")
     reply_cache_mb: float = Field(
         default=64.0, ge=0, description="encoded replies kept until the next commit (0: none)")
 
@@ -140,6 +143,11 @@ def _stats(center: Center, key: str, p: Selector) -> Any:
             "center": center.node.metrics.snapshot(), "uptime_s": round(center.node.uptime_s, 3)}
 
 
+def _tracks(center: Center, key: str, p: Selector) -> Any:
+    items = center.tracks.snapshot(p.robot)
+    return {"key": key, "count": len(items), "items": items}
+
+
 #: Every query key of the center (``keys.CENTER_QUERIES``), in that order.
 QUERIES: dict[str, Query] = {
     "robots": Query(_rows(Store.robots),
@@ -149,6 +157,7 @@ QUERIES: dict[str, Query] = {
     "incidents": Query(_rows(Store.incidents), kinds=INCIDENT_KINDS),
     "map": Query(_map, kinds=frozenset(REPORT_KINDS), map_limit=True),
     "stats": Query(_stats, allowed=frozenset({"format"}), cacheable=False),
+    "tracks": Query(_tracks, allowed=frozenset({"robot", "format"}), cacheable=False),
 }
 
 
@@ -163,6 +172,8 @@ class Center:
         self._live_lock = threading.Lock()
         self._replies = ReplyCache(int(settings.reply_cache_mb * 2**20))
         self.events = node.publisher(keys.CENTER_EVENTS)
+        self.tracks = Tracks(settings.track_step_m, settings.track_points)
+        node.subscribe(keys.ODOM.bind(robot="*"), depth=16)(self._on_odom)
         writer = node.serial()  # the store's one writer: ingest and liveliness updates
         self.ingest: BatchQueryable = node.batch_queryable(
             keys.center_ingest("*"), self._ingest, max_batch=settings.max_batch,
@@ -264,6 +275,12 @@ class Center:
         """Tell watchers (the dashboard) that the store committed: they re-read at once."""
         self.events.put(StoreChanged(header=self.node.header(time.time(), frame_id="center"),
                                      generation=self.store.generation, **what))
+
+    def _on_odom(self, odom: Odometry, key: str) -> None:
+        """A robot's pose: its track, announced when the path grew (every ``track_step_m``)."""
+        robot = keys.parse(key).robot
+        if self.tracks.add(robot, odom, time.time()):
+            self._changed(moved=[robot])
 
     # --- liveliness -------------------------------------------------------------------
 

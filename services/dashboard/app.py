@@ -39,7 +39,7 @@ COOKIE = "sarbot_token"
 HEARTBEAT_S = 15.0
 #: Center keys the page reads (``/api/<name>``).
 API_KEYS = ("robots", "victims", "obstacles", "openings", "areas", "hazards", "incidents", "map",
-            "stats")
+            "stats", "tracks")
 assert set(API_KEYS) <= set(keys.CENTER_QUERIES)
 
 

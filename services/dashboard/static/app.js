@@ -22,7 +22,7 @@ const VICTIM_STATES = ["confirmed", "candidate", "withdrawn"];
 const SVG = "http://www.w3.org/2000/svg";
 const WGS84_A = 6378137.0, WGS84_E2 = 6.69437999014e-3;
 
-const view = { items: {}, robots: [], incidents: [], geo: null, selected: null, error: null };
+const view = { items: {}, robots: [], tracks: [], incidents: [], geo: null, selected: null, error: null };
 
 // --- small helpers --------------------------------------------------------------------
 
@@ -105,11 +105,12 @@ async function refresh() {
         const incidents = new URLSearchParams({ limit: "50" });
         if (f.robot) incidents.set("robot", f.robot);
         if (f.since) incidents.set("since", f.since);
-        const [robots, timeline, stats] = await Promise.all([
+        const [robots, timeline, stats, tracks] = await Promise.all([
           fetchJSON("/api/robots?limit=1000"), fetchJSON(`/api/incidents?${incidents}`),
-          fetchJSON("/api/stats")]);
+          fetchJSON("/api/stats"), fetchJSON(`/api/tracks${f.robot ? `?robot=${f.robot}` : ""}`)]);
         view.items = Object.fromEntries(lists);
         view.robots = robots.items;
+        view.tracks = tracks.items;
         view.incidents = timeline.items;
         view.geo = (stats.store || {}).geo_origin || null;
         view.error = null;
@@ -149,6 +150,7 @@ function drawMap(items) {
   map.setAttribute("viewBox", `0 0 ${W} ${H}`);
   map.replaceChildren();
   const pts = items.filter(([, it]) => it.position).map(([, it]) => it.position);
+  for (const t of view.tracks) pts.push(...t.path, t.pose);
   let [x0, y0, x1, y1] = pts.length ? [Infinity, Infinity, -Infinity, -Infinity] : [-5, -5, 5, 5];
   for (const [x, y] of pts) { x0 = Math.min(x0, x); y0 = Math.min(y0, y); x1 = Math.max(x1, x); y1 = Math.max(y1, y); }
   const pad = 2, cx = (x0 + x1) / 2, cy = (y0 + y1) / 2;
@@ -196,6 +198,25 @@ function drawMap(items) {
   }
   map.append(layer);
 
+  // robots: the path travelled and the latest pose, grey while offline
+  const online = Object.fromEntries(view.robots.map((r) => [r.robot, r.online]));
+  const fleet = svg("g", { class: "robots" });
+  for (const t of view.tracks) {
+    const state = online[t.robot] ? "online" : "offline";
+    fleet.append(svg("polyline", { class: `path ${state}`,
+                                   points: t.path.map(([x, y]) => `${sx(x).toFixed(1)},${sy(y).toFixed(1)}`).join(" ") }));
+    const deg = -t.pose[2] * 180 / Math.PI;  // yaw is counter-clockwise, screen y points down
+    const g = svg("g", { class: `marker robot ${state}`, "data-kind": "robot", "data-id": t.robot, tabindex: "0",
+                         transform: `translate(${sx(t.pose[0]).toFixed(1)} ${sy(t.pose[1]).toFixed(1)})` },
+      svg("title", {}, `robot ${t.robot} (${state})`),
+      svg("path", { d: "M10 0 L-6 -6 L-3 0 L-6 6 Z", transform: `rotate(${deg.toFixed(1)})`, class: `robot ${state}` }),
+      svg("text", { y: -9, class: "tag" }, t.robot));
+    if (view.selected && view.selected[0] === "robot" && view.selected[1] === t.robot) g.classList.add("selected");
+    g.addEventListener("click", () => select("robot", t.robot));
+    fleet.append(g);
+  }
+  map.append(fleet);
+
   // scale bar: a round length near a fifth of the width, bottom left
   const bar = niceStep(W / scale / 5, 1), len = bar * scale;
   map.append(svg("g", { class: "scalebar", transform: `translate(16 ${H - 24})` },
@@ -239,9 +260,10 @@ function drawRobots() {
   select.replaceChildren(el("option", { value: "" }, "all"), ...names.map((n) => el("option", { value: n }, n)));
   select.value = names.includes(chosen) ? chosen : "";
   for (const r of view.robots) {
-    body.append(el("tr", { "data-robot": r.robot, class: r.online ? "online" : "offline" },
+    const tr = body.appendChild(el("tr", { "data-robot": r.robot, class: r.online ? "online" : "offline" },
       el("td", {}, r.robot), el("td", {}, el("span", { class: `badge ${r.online ? "on" : "off"}` }, r.online ? "online" : "offline")),
       el("td", {}, `${r.reports} reports`), el("td", {}, `last ${ago(r.last_report)}`)));
+    tr.addEventListener("click", () => select("robot", r.robot));
   }
 }
 
@@ -256,6 +278,7 @@ function drawDetails() {
   box.replaceChildren(el("h2", {}, "Details"));
   if (!view.selected) { box.append(el("p", { class: "hint" }, "Click something on the map or in a list.")); return; }
   const [kind, id] = view.selected;
+  if (kind === "robot") { drawRobotDetails(box, id); return; }
   const it = (view.items[kind] || []).find((x) => String(x.id) === String(id));
   if (!it) { box.append(el("p", { class: "hint" }, `${kind} ${id} is not shown with these filters.`)); return; }
   const dl = el("dl");
@@ -273,6 +296,23 @@ function drawDetails() {
     img.addEventListener("error", () => img.replaceWith(el("p", { class: "hint" }, "no evidence image at the center")));
     box.append(img);
   }
+}
+
+function drawRobotDetails(box, name) {
+  const r = view.robots.find((x) => x.robot === name) || {}, t = view.tracks.find((x) => x.robot === name);
+  const dl = el("dl");
+  const add = (k, v) => dl.append(el("dt", {}, k), el("dd", {}, v));
+  add("robot", name);
+  add("state", r.online ? "online" : "offline");
+  if (t) {
+    add("pose", `(${t.pose[0].toFixed(2)}, ${t.pose[1].toFixed(2)}), heading ${(t.pose[2] * 180 / Math.PI).toFixed(0)}°`);
+    add("path travelled", `${t.length_m.toFixed(1)} m`);
+    add("pose received", ago(t.received));
+  }
+  add("last report", ago(r.last_report));
+  add("reports", cell("reports", r.reports));
+  add("services", cell("services", r.services));
+  box.append(dl);
 }
 
 function openViewer(src, alt) {

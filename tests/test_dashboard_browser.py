@@ -20,8 +20,8 @@ import pytest
 import zenoh
 
 from common import keys
-from common.config import NodeSettings
 from common.codec import encode
+from common.config import NodeSettings
 from common.messages import Header, Odometry, Report
 from common.net import free_port
 from common.node import get, open_session

@@ -16,7 +16,7 @@ from common import keys
 from common.datasets.carmen import CarmenLaser, CarmenOdom, CarmenParam, beam_geometry, has_odom, iter_log
 from common.datasets.carmen import max_range as carmen_max_range
 from common.datasets.textlog import Bad
-from common.messages import LaserScan, Odometry
+from common.messages import LaserScan
 from common.playback.poses import PlanarSite, planar_odometry
 from common.playback.scans import laser_scan
 from common.playback.timeline import Entry, Item, Recording, drop_spikes, ready
@@ -29,8 +29,8 @@ def _flaser(rec: CarmenLaser, robot: str, range_max: float) -> LaserScan:
 
 def carmen_recording(path: Path, robot: str, lidar: str | None = "front", odom: bool = True) -> Recording:
     """The FLASER scans (on ``lidar``, None: none) and the odometry (``odom``) of a CARMEN log."""
-    scan_key = keys.lidar2d_scan(robot, lidar) if lidar else None
-    odom_key = keys.odom(robot) if odom else None
+    scan_key = keys.LIDAR2D_SCAN.key(robot=robot, lidar=lidar) if lidar else None
+    odom_key = keys.ODOM.key(robot=robot) if odom else None
     from_flaser = odom and not has_odom(path)
 
     def stream() -> Iterator[Entry]:
@@ -49,14 +49,14 @@ def carmen_recording(path: Path, robot: str, lidar: str | None = "front", odom: 
             if isinstance(rec, CarmenOdom):
                 assert odom_key is not None
                 msg = planar_odometry(site, rec.stamp, robot, rec.x, rec.y, rec.theta, rec.tv, rec.rv)
-                yield Item(rec.stamp, odom_key, Odometry, ready(msg), where)
+                yield Item(rec.stamp, odom_key, keys.ODOM.kind, ready(msg), where)
                 continue
             if scan_key is not None:
-                yield Item(rec.stamp, scan_key, LaserScan,
+                yield Item(rec.stamp, scan_key, keys.LIDAR2D_SCAN.kind,
                            partial(_flaser, rec, robot, carmen_max_range(params)), where)
             if from_flaser and odom_key is not None:
                 msg = planar_odometry(site, rec.stamp, robot, *rec.robot_pose)
-                yield Item(rec.stamp, odom_key, Odometry, ready(msg), where)
+                yield Item(rec.stamp, odom_key, keys.ODOM.kind, ready(msg), where)
 
     notes = ["odometry from the FLASER odom_* poses (the log has no ODOM)"] if from_flaser else []
     return Recording(name=str(path), streams=lambda: [drop_spikes(stream())], notes=notes)

@@ -18,6 +18,7 @@ from common import keys
 from common.datasets import DatasetError
 from common.datasets.kitti import KittiRawDrive, open_raw_drive, read_velodyne
 from common.datasets.pcd import read_pcd
+from common.keys import Topic
 from common.messages import Header, PointCloud
 from common.playback.timeline import Entry, Item, Recording, synthetic_times
 
@@ -31,12 +32,14 @@ def _message(path: Path, stamp: float, robot: str) -> PointCloud:
     return PointCloud(header=Header(stamp=stamp, frame_id=FRAME_ID, robot_id=robot), points=points)
 
 
-def scans_recording(name: str, scans: list[tuple[float, Path]], key: str, robot: str) -> Recording:
+def scans_recording(name: str, scans: list[tuple[float, Path]], topic: Topic[PointCloud],
+                    robot: str) -> Recording:
     """Scan files (``.bin`` or ``.pcd``) at given stamps, each read when played."""
+    key = topic.key()
 
     def stream() -> Iterator[Entry]:
         for stamp, path in scans:
-            yield Item(stamp, key, PointCloud, partial(_message, path, stamp, robot), str(path))
+            yield Item(stamp, key, topic.kind, partial(_message, path, stamp, robot), str(path))
 
     span = (scans[0][0], scans[-1][0]) if scans else None
     return Recording(name=name, streams=lambda: [stream()], span=span)
@@ -61,19 +64,19 @@ def open_lidar3d(source: str, robot: str, lidar: str = "top", rate_hz: float = K
                  start: float | None = None) -> Recording:
     """The scans of a KITTI object folder (``velodyne/``), a KITTI raw drive or its
     ``velodyne_points/``, a folder of ``.bin``/``.pcd`` files, or one such file."""
-    key = keys.lidar3d_points(robot, lidar)
+    topic = keys.LIDAR3D_POINTS.bind(robot=robot, lidar=lidar)
     start = time.time() if start is None else start
     path = Path(source)
     if path.is_file():
         if path.suffix.lower() not in READERS:
             raise DatasetError(f"{path}: not a .bin or .pcd scan")
-        return scans_recording(str(path), [(start, path)], key, robot)
+        return scans_recording(str(path), [(start, path)], topic, robot)
     if not path.is_dir():
         raise DatasetError(f"{path}: no such LiDAR source")
     if (path / "timestamps.txt").is_file() and (path / "data").is_dir():  # KITTI raw velodyne_points/
         drive = open_raw_drive(path.parent)
         return scans_recording(str(path), [(f.stamp, f.path) for f in drive.frames(path.name, ".bin")],
-                               key, robot)
+                               topic, robot)
     for sub in (path / "velodyne", path / "training" / "velodyne"):
         if sub.is_dir():
             path = sub
@@ -84,9 +87,9 @@ def open_lidar3d(source: str, robot: str, lidar: str = "top", rate_hz: float = K
             frames = raw.frames("velodyne_points", ".bin")
             if not frames:
                 raise DatasetError(f"{raw.drive_dir}: no velodyne_points/data/*.bin scans")
-            return scans_recording(str(raw.drive_dir), [(f.stamp, f.path) for f in frames], key, robot)
+            return scans_recording(str(raw.drive_dir), [(f.stamp, f.path) for f in frames], topic, robot)
     files = _scan_files(path)
     if not files:
         raise DatasetError(f"{path}: no .bin or .pcd scans in this folder")
     return scans_recording(str(path), list(zip(synthetic_times(len(files), rate_hz, start), files,
-                                               strict=True)), key, robot)
+                                               strict=True)), topic, robot)

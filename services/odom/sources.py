@@ -28,7 +28,6 @@ from common.datasets.kitti import (
 )
 from common.datasets.textlog import Bad
 from common.geometry import invert
-from common.messages import Odometry
 from common.playback.carmen import carmen_recording
 from common.playback.poses import PlanarSite, planar_odometry, pose_odometry
 from common.playback.timeline import Entry, Item, Recording, ready
@@ -39,7 +38,8 @@ DEFAULT_RATE_HZ = 10.0
 def oxts_recording(drive: KittiRawDrive, robot: str) -> Recording:
     """The OXTS records of a KITTI raw drive as site-frame odometry of the Velodyne."""
     frames = drive.frames("oxts", ".txt")
-    key = keys.odom(robot)
+    topic = keys.ODOM.bind(robot=robot)
+    key = topic.key()
     notes = []
     try:
         t_imu_base: np.ndarray | None = invert(drive.t_velo_imu())
@@ -66,7 +66,7 @@ def oxts_recording(drive: KittiRawDrive, robot: str) -> Recording:
             f, p = r
             msg = pose_odometry(next(poses), f.stamp, robot, v_forward=p.vf, yaw_rate=p.wu,
                                 latitude=p.lat, longitude=p.lon, altitude=p.alt)
-            yield Item(f.stamp, key, Odometry, ready(msg), str(f.path))
+            yield Item(f.stamp, key, topic.kind, ready(msg), str(f.path))
 
     span = (frames[0].stamp, frames[-1].stamp) if frames else None
     return Recording(name=str(drive.drive_dir / "oxts"), streams=lambda: [stream()], span=span, notes=notes)
@@ -74,7 +74,8 @@ def oxts_recording(drive: KittiRawDrive, robot: str) -> Recording:
 
 def origin_recording(robot: str, rate_hz: float = DEFAULT_RATE_HZ) -> Recording:
     """A robot standing at the site origin, stamped with the wall clock at ``rate_hz`` (live)."""
-    key = keys.odom(robot)
+    topic = keys.ODOM.bind(robot=robot)
+    key = topic.key()
     site = PlanarSite()
 
     def stream() -> Iterator[Entry]:
@@ -84,7 +85,7 @@ def origin_recording(robot: str, rate_hz: float = DEFAULT_RATE_HZ) -> Recording:
             if delay > 0:
                 time.sleep(delay)
             stamp = time.time()
-            yield Item(stamp, key, Odometry, ready(planar_odometry(site, stamp, robot, 0.0, 0.0, 0.0)),
+            yield Item(stamp, key, topic.kind, ready(planar_odometry(site, stamp, robot, 0.0, 0.0, 0.0)),
                        "origin")
             next_t += 1.0 / rate_hz
 

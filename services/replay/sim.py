@@ -12,12 +12,10 @@ from urllib.parse import parse_qs
 
 from common import keys
 from common.datasets import DatasetError
-from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
+from common.messages import Message
 from common.playback.timeline import Entry, Item, Recording, ready
 from services.sim.render import SimFrame, Simulator
 from services.sim.scene import VARIANTS, SceneError, load_scene
-
-STREAM_KINDS: tuple[type[Message], ...] = (CompressedImage, PointCloud, LaserScan, Odometry)
 
 
 def parse_spec(spec: str) -> tuple[str, str | None]:
@@ -52,14 +50,14 @@ def sim_recording(spec: str, robot: str) -> Recording:
         return frame(i).messages()[stream][1]
 
     def calib() -> Iterator[Entry]:
-        yield Item(float(sim.stamps[0]), keys.calib(robot), Calibration, ready(sim.calibration()), name)
+        yield Item(float(sim.stamps[0]), keys.CALIB.key(robot=robot), keys.CALIB.kind,
+                   ready(sim.calibration()), name)
 
     def stream(index: int, key: str, kind: type[Message]) -> Iterator[Entry]:
         for i, stamp in enumerate(sim.stamps):
             yield Item(float(stamp), key, kind, partial(message, i, index), f"{name}#frame{i}")
 
     def streams() -> list[Iterable[Entry]]:
-        return [calib(), *(stream(k, key, kind) for k, (key, kind) in
-                           enumerate(zip(sim.keys, STREAM_KINDS, strict=True)))]
+        return [calib(), *(stream(k, t.key(), t.kind) for k, t in enumerate(sim.topics))]
 
     return Recording(name, streams, span=(float(sim.stamps[0]), float(sim.stamps[-1])))

@@ -29,7 +29,7 @@ from common.datasets.images import JpegCache
 from common.datasets.kitti import KittiRawDrive, iter_object_frames, open_raw_drive
 from common.datasets.mcapio import iter_recording, mcap_files
 from common.datasets.textlog import Bad
-from common.messages import KINDS, Calibration
+from common.messages import KINDS
 from common.playback.carmen import carmen_recording
 from common.playback.timeline import Entry, Item, Recording, combine, ready, synthetic_times
 from services.camera.sources import KITTI_RATE_HZ, files_recording
@@ -48,7 +48,7 @@ class Names:
 
 
 def _calibration_item(t: float, robot: str, path: Path, image_size: tuple[int, int] | None = None) -> Item:
-    return Item(t, keys.calib(robot), Calibration,
+    return Item(t, keys.CALIB.key(robot=robot), keys.CALIB.kind,
                 partial(load_calibration, path, robot, image_size), str(path))
 
 
@@ -60,9 +60,9 @@ def kitti_object_recording(root: Path, robot: str, names: Names, cache: JpegCach
     stamps = synthetic_times(len(frames), KITTI_RATE_HZ, time.time() if start is None else start)
     name = str(root)
     camera = files_recording(name, [(t, f.image_path) for t, f in zip(stamps, frames, strict=True)],
-                             keys.camera_image(robot, names.camera), robot, cache)
+                             keys.CAMERA_IMAGE.bind(robot=robot, cam=names.camera), robot, cache)
     lidar = scans_recording(name, [(t, f.velodyne_path) for t, f in zip(stamps, frames, strict=True)],
-                            keys.lidar3d_points(robot, names.lidar3d), robot)
+                            keys.LIDAR3D_POINTS.bind(robot=robot, lidar=names.lidar3d), robot)
 
     def calib() -> Iterator[Entry]:
         for t, f in zip(stamps, frames, strict=True):
@@ -82,10 +82,10 @@ def kitti_raw_recording(drive: KittiRawDrive, robot: str, names: Names, cache: J
             notes.append(f"{drive.drive_dir / sensor}: no data/ files, stream not replayed")
     if images:
         parts.append(files_recording(str(drive.drive_dir), [(f.stamp, f.path) for f in images],
-                                     keys.camera_image(robot, names.camera), robot, cache))
+                                     keys.CAMERA_IMAGE.bind(robot=robot, cam=names.camera), robot, cache))
     if scans:
         parts.append(scans_recording(str(drive.drive_dir), [(f.stamp, f.path) for f in scans],
-                                     keys.lidar3d_points(robot, names.lidar3d), robot))
+                                     keys.LIDAR3D_POINTS.bind(robot=robot, lidar=names.lidar3d), robot))
     if drive.has("oxts"):
         parts.append(oxts_recording(drive, robot))
     starts = [p.span[0] for p in parts if p.span is not None]

@@ -16,6 +16,7 @@ import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -310,7 +311,7 @@ class SimFrame:
     scan: LaserScan
     odom: Odometry
     truth: FrameTruth
-    keys: tuple[str, str, str, str]  # camera, lidar3d, lidar2d, odom
+    keys: tuple[str, ...]  # camera, lidar3d, lidar2d, odom
     render_ms: dict[str, float]
 
     def messages(self) -> list[tuple[str, Message]]:
@@ -351,9 +352,12 @@ class Simulator:
         self.lidar3d = Spinner.of(el3, n3, 2 * math.pi, np.eye(4), s.lidar3d)
         self.lidar2d = Spinner.of(np.zeros(1), s.lidar2d.beams, math.radians(s.lidar2d.fov_deg),
                                   _mount(s.lidar2d.mount), s.lidar2d)
-        self.keys = (keys.camera_image(robot_id, s.camera.name),
-                     keys.lidar3d_points(robot_id, s.lidar3d.name),
-                     keys.lidar2d_scan(robot_id, s.lidar2d.name), keys.odom(robot_id))
+        #: camera, lidar3d, lidar2d, odom: the order of :meth:`SimFrame.messages`
+        self.topics: tuple[keys.Topic[Any], ...] = (
+            keys.CAMERA_IMAGE.bind(robot=robot_id, cam=s.camera.name),
+            keys.LIDAR3D_POINTS.bind(robot=robot_id, lidar=s.lidar3d.name),
+            keys.LIDAR2D_SCAN.bind(robot=robot_id, lidar=s.lidar2d.name), keys.ODOM.bind(robot=robot_id))
+        self.keys = tuple(t.key() for t in self.topics)
 
     # --- poses ------------------------------------------------------------------------
 

@@ -122,3 +122,26 @@ def test_perception_imports_no_other_service_and_no_sim(pkg: str) -> None:
     bad = sorted({t for m in GRAPH if _package_of(m) == ("services", pkg)
                   for t in GRAPH[m] if _package_of(t)[0] != "common" and _package_of(t) != ("services", pkg)})
     assert bad == []
+
+
+#: ``common/`` from the bottom up (docs/architecture.md): a module imports only from the
+#: groups before its own (and from inside its own package).
+COMMON_ORDER: list[set[str]] = [
+    {"messages", "geometry", "log", "net", "sqlite", "allocator", "data"},
+    {"codec", "keys"},
+    {"config", "datasets"},
+    {"node"},
+    {"playback"},
+]
+
+
+@pytest.mark.parametrize("module", sorted(m for m in GRAPH if m.startswith("common.")))
+def test_common_modules_import_only_lower_ones(module: str) -> None:
+    def level(name: str) -> int:
+        top = name.split(".")[1]
+        return next(i for i, group in enumerate(COMMON_ORDER) if top in group)
+
+    mine = module.split(".")[1]
+    up = sorted(t for t in GRAPH[module] if t.count(".") >= 1 and t.split(".")[1] != mine
+                and level(t) >= level(module))
+    assert up == [], f"{module} imports a module at or above its level: {up}"

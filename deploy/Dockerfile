@@ -19,6 +19,7 @@ RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml
 
 COPY common ./common
 COPY services ./services
+COPY evaluation ./evaluation
 RUN pip install --no-deps . \
  && useradd --system --uid 10001 --home-dir /var/lib/sarbot --shell /usr/sbin/nologin sarbot \
  && mkdir -p /var/lib/sarbot \

@@ -66,13 +66,13 @@ def test_copied_paths_exist_and_reach_the_build_context() -> None:
         if word == "COPY":
             *sources, _dest = shlex.split(args)
             copied += [s for s in sources if not s.startswith("--")]
-    assert {"pyproject.toml", "README.md", "common", "services", "deploy"} <= set(copied)
+    assert {"pyproject.toml", "README.md", "common", "services", "evaluation", "deploy"} <= set(copied)
     for source in copied:
         assert (REPO / source).exists(), source
         assert not dockerignored(source), f"{source} is excluded by .dockerignore"
     # What pip needs to build the package, and the replay's default scene.
-    for needed in ("common/keys.py", "services/cli/main.py", "deploy/scenes/default.yaml",
-                   "deploy/zenoh/secure/server-router.json5"):
+    for needed in ("common/keys.py", "services/cli/main.py", "evaluation/kitti.py",
+                   "deploy/scenes/default.yaml", "deploy/zenoh/secure/server-router.json5"):
         assert not dockerignored(needed), needed
 
 

@@ -9,7 +9,7 @@ from common.config import ConfigError
 from common.messages import Header, PublicationStats, ServiceStats, SubscriptionStats
 from services.dashboard import metrics
 from services.dashboard.link import Stats
-from services.dashboard.service import DashboardSettings, is_loopback
+from services.dashboard.settings import DashboardSettings, is_loopback
 
 
 @pytest.mark.parametrize(("host", "loopback"), [

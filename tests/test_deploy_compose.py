@@ -153,7 +153,7 @@ def test_dashboard_is_on_the_server_side_behind_a_token_and_tls() -> None:
     assert stats_key(dashboard) == "sar/center/service/dashboard/stats"
     # without a token the container's settings are refused (it listens on 0.0.0.0 inside)
     from common.config import ConfigError
-    from services.dashboard.service import DashboardSettings
+    from services.dashboard.settings import DashboardSettings
 
     unset = compose_config("server")["services"]["dashboard"]["environment"]
     with pytest.raises(ConfigError, match="at least 8 characters"):

@@ -14,7 +14,6 @@ import binascii
 import hmac
 from collections.abc import AsyncIterator
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from starlette.applications import Starlette
 from starlette.concurrency import run_in_threadpool
@@ -29,9 +28,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from common import keys
 from services.dashboard import metrics
 from services.dashboard.link import Answer, CenterLink
-
-if TYPE_CHECKING:
-    from services.dashboard.service import DashboardSettings
+from services.dashboard.settings import DashboardSettings
 
 STATIC = Path(__file__).with_name("static")
 COOKIE = "sarbot_token"

@@ -12,6 +12,11 @@ camera is fine and saw the cluster but found no person, a person-shaped cluster 
 possible victim, its confidence scaled by ``unconfirmed_victim_factor`` (0 restores the
 paper's rule). Detectors miss people who are small, far, partly buried or lying in odd
 poses, and for a rescue a missed person costs more than a second look.
+
+Because of that, a possible victim is not yet a victim a commander should send rescuers
+to: :class:`VictimMap` keeps each place where a person was seen, gathers the evidence of
+every scan on it (:class:`VictimTrack`) and decides its state, candidate → confirmed, or
+withdrawn when later views contradict it (the rules and why: :meth:`VictimTrack.state`).
 """
 
 from __future__ import annotations

@@ -10,7 +10,7 @@ import annotated_types as at
 import numpy as np
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
 from common.messages import Array, Message
@@ -95,7 +95,16 @@ def model(cls: type[BaseModel]) -> st.SearchStrategy[Any]:
     fields = {name: for_annotation(f.annotation if not f.metadata else
                                    typing.Annotated[f.annotation, *f.metadata], f)
               for name, f in cls.model_fields.items()}
-    return st.fixed_dictionaries(fields).map(lambda d: cls.model_validate(d))
+    return st.fixed_dictionaries(fields).map(lambda d: _valid(cls, d)).filter(lambda m: m is not None)
+
+
+def _valid(cls: type[BaseModel], data: dict[str, Any]) -> BaseModel | None:
+    """The model, or None where a validator across fields refuses the drawn values (a
+    victim report's state); each field alone is drawn within its own bounds."""
+    try:
+        return cls.model_validate(data)
+    except ValidationError:
+        return None
 
 
 def message(cls: type[Message]) -> st.SearchStrategy[Message]:

@@ -469,7 +469,7 @@ ReportKind = Literal["victim", "obstacle", "inaccessible", "opening", "hazard"]
 REPORT_KINDS: tuple[str, ...] = ("victim", "obstacle", "inaccessible", "opening", "hazard")
 VictimState = Literal["candidate", "confirmed", "withdrawn"]
 VICTIM_STATES: tuple[str, ...] = ("candidate", "confirmed", "withdrawn")
-#: Largest victim picture a report may carry (a crop around the person, not a frame).
+#: Largest victim picture fusion sends (a crop around the person, not a frame).
 MAX_VICTIM_IMAGE = 30 * 1024
 
 
@@ -511,14 +511,11 @@ class Report(Message):
     evidence: VictimEvidence | None = Field(default=None, description="victims: what the report rests on")
 
     @model_validator(mode="after")
-    def _victim_fields(self) -> Report:
-        if self.kind == "victim":
-            if self.state is not None and self.state not in VICTIM_STATES:
-                raise ValueError(f"a victim's state is one of {', '.join(VICTIM_STATES)}, "
-                                 f"not {self.state!r}")
-            if self.image is not None and len(self.image) > MAX_VICTIM_IMAGE:
-                raise ValueError(f"a victim's image is at most {MAX_VICTIM_IMAGE} bytes, "
-                                 f"not {len(self.image)}")
+    def _victim_state(self) -> Report:
+        """A victim's state is one the center knows how to merge."""
+        if self.kind == "victim" and self.state is not None and self.state not in VICTIM_STATES:
+            raise ValueError(f"a victim's state is one of {', '.join(VICTIM_STATES)}, "
+                             f"not {self.state!r}")
         return self
 
 

@@ -406,8 +406,6 @@ def test_a_victim_keeps_one_picture_the_best(store: Store) -> None:
     assert stored == 1
 
 
-def test_a_victim_state_must_be_known_and_its_picture_small() -> None:
+def test_a_victim_state_must_be_known() -> None:
     with pytest.raises(ValueError, match="state"):
         victim("maybe", (1.0, 1.0, 0.0))
-    with pytest.raises(ValueError, match="at most"):
-        victim("candidate", (1.0, 1.0, 0.0), image=b"x" * (31 * 1024))

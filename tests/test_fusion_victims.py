@@ -164,20 +164,21 @@ def test_a_car_or_cyclist_under_a_ceiling_is_an_obstacle_with_its_size() -> None
     car = cluster(6.0, 1.5, size=(3.5, 1.7, 1.5), cid=1)  # vehicle-sized
     # the top ring sweeping the ceiling: thin, long, 2.6 m up
     ring = cluster(7.0, 0.0, size=(2.0, 0.3, 0.03), z0=2.1, cid=2, height=2.6)
-    outdoors = fusion.fuse(scan3d(1.0, [car]), None).objects
+    outdoors = Fusion("r1", FusionParams(), CAL).fuse(scan3d(1.0, [car]), None).objects
     assert outdoors is not None and outdoors.objects[0].label == "vehicle"
     assert not sees_ceiling(scan3d(1.0, [car]), fusion.params)
     assert sees_ceiling(scan3d(1.1, [car, ring]), fusion.params)
     reports = []
-    for k in range(4):
+    need = fusion.params.ceiling_min_scans  # one overhead branch or sign is no roof
+    for k in range(need + 3):
         r = fusion.fuse(scan3d(1.1 + 0.1 * k, [car, ring]), None)
         assert r.objects is not None
-        assert {o.label for o in r.objects.objects} >= {"obstacle"}
-        assert "vehicle" not in {o.label for o in r.objects.objects}
+        labels = {o.label for o in r.objects.objects}
+        assert ("vehicle" in labels) == (k < need - 1), (k, labels)
         reports += r.reports
     obstacle = next(r for r in reports if r.kind == "obstacle")
     assert obstacle.label == "obstacle" and obstacle.details["length_m"] == pytest.approx(3.5)
-    assert fusion.counters["outdoor_labels_indoors"] >= 4
+    assert fusion.counters["outdoor_labels_indoors"] == 4
     # long after the last ceiling, the size rule's label is back
     later = fusion.fuse(scan3d(1.1 + fusion.params.indoor_hold_s + 1.0, [car]), None).objects
     assert later is not None and later.objects[0].label == "vehicle"

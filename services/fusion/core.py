@@ -16,6 +16,7 @@ dropped otherwise), clusters behind the camera, invalid ranges in a scan, odomet
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
@@ -149,7 +150,7 @@ class Fusion:
         self._seq = {"objects": 0, "openings": 0}
         self._widths: dict[int, _Widths] = {}
         self.victims = VictimMap(p)
-        self._ceiling_seen = -math.inf
+        self._ceiling_seen: deque[float] = deque()  # stamps of the recent scans that saw a ceiling
 
     # --- bookkeeping -------------------------------------------------------------------
 
@@ -281,13 +282,17 @@ class Fusion:
         return result
 
     def _indoor_labels(self, obs: list[Observation], clusters: Clusters) -> list[Observation]:
-        """Under a ceiling (one seen within ``indoor_hold_s``), a car or a bicycle is a
-        detector's or a size rule's mistake: such labels become a generic ``obstacle``
-        (its report gives the size), counted in ``outdoor_labels_indoors``."""
+        """Under a ceiling (seen in ``ceiling_min_scans`` scans of the last ``indoor_hold_s``:
+        one overhead branch or sign is no roof), a car or a bicycle is a detector's or a size
+        rule's mistake: such labels become a generic ``obstacle`` (its report gives the
+        size), counted in ``outdoor_labels_indoors``."""
         stamp = clusters.header.stamp
+        hold = self.params.indoor_hold_s
         if sees_ceiling(clusters, self.params):
-            self._ceiling_seen = stamp
-        if not 0.0 <= stamp - self._ceiling_seen <= self.params.indoor_hold_s:
+            self._ceiling_seen.append(stamp)
+        while self._ceiling_seen and not 0.0 <= stamp - self._ceiling_seen[0] <= hold:
+            self._ceiling_seen.popleft()
+        if len(self._ceiling_seen) < self.params.ceiling_min_scans:
             return obs
         outdoor = set(self.params.outdoor_labels)
         out = [replace(o, label="obstacle") if o.label in outdoor else o for o in obs]

@@ -211,6 +211,8 @@ class FusionParams(BaseModel):
         default=0.15, gt=0, description="a ceiling ring is no thicker than this (vertically), m")
     ceiling_ring_min_length: float = Field(
         default=1.5, gt=0, description="a ceiling ring is at least this long, m")
+    ceiling_min_scans: int = Field(
+        default=3, ge=1, description="indoors once this many scans within indoor_hold_s saw a ceiling")
     indoor_hold_s: float = Field(
         default=5.0, gt=0, description="a ceiling seen this recently (sensor time) means indoors, s")
     image_buffer: int = Field(default=8, ge=1, le=64, description="camera frames kept for crops")

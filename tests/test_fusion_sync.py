@@ -63,6 +63,37 @@ def test_replay_restart_clears_old_frames() -> None:
     assert pairs == []  # the old frame at 100 s is gone; this scan waits
 
 
+def test_scans_wait_only_as_long_as_the_camera_lags_them() -> None:
+    s = sync()
+    for k in range(10):  # frames arrive 0.1 s after the scans of the same stamp
+        t = 1.0 + 0.1 * k
+        s.add_scan(scan(t), now=t)
+        s.add_detections(detections(t, []), now=t + 0.1)
+    wait, _ = s.wait_s(3.0)
+    assert wait == pytest.approx(0.12)
+    s.add_scan(scan(3.0), now=3.0)
+    assert s.expire(3.1) == []
+    assert [p.reason for p in s.expire(3.13)] == ["timeout"]
+
+
+def test_a_camera_lagging_beyond_the_timeout_is_not_waited_for() -> None:
+    s = sync()
+    for k in range(10):  # a detector 1.2 s late: its frame would come after the 0.3 s timeout
+        t = 1.0 + 0.1 * k
+        s.add_scan(scan(t), now=t)
+        s.add_detections(detections(t - 1.2, []), now=t)
+    pairs = s.add_scan(scan(3.0), now=3.0)
+    assert [p.reason for p in pairs][-1:] == ["camera_late"] and s.waiting() == 0
+
+
+def test_a_silent_camera_is_not_waited_for() -> None:
+    s = sync()
+    s.add_scan(scan(1.0), now=0.0)
+    assert s.expire(0.31)[0].reason == "timeout"  # no frame yet: the camera may be starting
+    pairs = s.add_scan(scan(3.5), now=2.5)  # nothing for longer than the 2 s buffer
+    assert [p.reason for p in pairs] == ["camera_silent"]
+
+
 def odom(t: float, x: float, y: float = 0.0, yaw: float = 0.0) -> Odometry:
     return Odometry(header=Header(stamp=t, frame_id="site"), x=x, y=y, yaw=yaw)
 

@@ -1,8 +1,8 @@
 """Time: pairing camera detections with LiDAR clusters, and the robot's pose at any stamp.
 
-Everything here runs on sensor time (header stamps); only the give-up timeout of a scan
-waiting for its camera frame is wall-clock time, passed in by the caller, because it
-guards against a camera that never answers.
+Everything here runs on sensor time (header stamps); only how long a scan waits for its
+camera frame is wall-clock time, passed in by the caller, because it guards against a
+camera that answers late or never.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 
 from common.messages import Detections, Header, Message, Odometry
 
-PairReason = Literal["matched", "no_frame", "timeout", "overflow"]
+PairReason = Literal["matched", "no_frame", "timeout", "overflow", "camera_late", "camera_silent"]
 S = TypeVar("S", bound=Message)
 
 
@@ -33,7 +33,33 @@ class Pair(Generic[S]):
 @dataclass
 class _Waiting(Generic[S]):
     scan: S
-    since: float  # wall clock when it arrived
+    deadline: float  # wall clock when it is fused with what there is
+    reason: PairReason  # why, if then without the camera
+
+
+class Delays:
+    """How late each stream arrives after its stamp (wall clock − stamp), recent samples.
+
+    Only differences between two streams mean anything (the sensor clock and the wall clock
+    need not agree), so the camera's lag behind the scans is the camera's high quantile
+    minus the scans' median.
+    """
+
+    def __init__(self, size: int = 50) -> None:
+        self._frames: deque[float] = deque(maxlen=size)
+        self._scans: deque[float] = deque(maxlen=size)
+
+    def frame(self, offset: float) -> None:
+        self._frames.append(offset)
+
+    def scan(self, offset: float) -> None:
+        self._scans.append(offset)
+
+    def camera_lag(self, quantile: float = 0.9) -> float | None:
+        """Seconds a frame arrives after a scan of the same stamp (None: not seen yet)."""
+        if not self._frames or not self._scans:
+            return None
+        return float(np.quantile(self._frames, quantile) - np.median(self._scans))
 
 
 class FrameSync(Generic[S]):
@@ -41,19 +67,42 @@ class FrameSync(Generic[S]):
 
     A scan is paired with the detection frame nearest in stamp within ``slop``. Frames
     arrive in stamp order, so once a frame at or after the scan's stamp is known, no closer
-    one can come and the pair is final; until then the scan waits, at most ``timeout``
-    seconds of wall-clock time, and is then fused with the best frame within the slop, or
-    without the camera.
+    one can come and the pair is final; until then the scan waits and is then fused with
+    the best frame within the slop, or without the camera.
+
+    How long it waits follows the camera's observed lag behind the scans (its 90th
+    percentile plus ``margin``), at most ``timeout``. A scan does not wait at all for a
+    frame that cannot come in time: when that lag exceeds ``timeout`` (a detector slower
+    than the budget: ``camera_late``), or when no frame came for ``buffer_s`` (no camera:
+    ``camera_silent``). Before the first frame a scan waits the whole ``timeout``.
     """
 
-    def __init__(self, slop: float, timeout: float, buffer_s: float = 2.0, max_waiting: int = 8) -> None:
+    def __init__(self, slop: float, timeout: float, buffer_s: float = 2.0, max_waiting: int = 8,
+                 margin: float = 0.02) -> None:
         self.slop = slop
         self.timeout = timeout
         self.buffer_s = buffer_s
         self.max_waiting = max_waiting
+        self.margin = margin
+        self.delays = Delays()
         self._frames: deque[Detections] = deque()
         self._waiting: deque[_Waiting[S]] = deque()
+        self._last_frame: float | None = None  # wall clock of the newest frame's arrival
+        self._first_scan: float | None = None
         self.resets = 0
+
+    def wait_s(self, now: float) -> tuple[float, PairReason]:
+        """How long a scan arriving ``now`` may wait, and the reason if it is fused without."""
+        heard = self._last_frame if self._last_frame is not None else self._first_scan
+        if heard is not None and now - heard > self.buffer_s:
+            return 0.0, "camera_silent"
+        lag = self.delays.camera_lag()
+        if lag is None:
+            return self.timeout, "timeout"
+        wait = max(0.0, lag + self.margin)
+        if wait > self.timeout:
+            return 0.0, "camera_late"
+        return wait, "timeout"
 
     def _best(self, stamp: float) -> Detections | None:
         best, err = None, self.slop
@@ -77,9 +126,12 @@ class FrameSync(Generic[S]):
             out.append(Pair(w.scan, frame, "matched" if frame is not None else "no_frame"))
         return out
 
-    def add_detections(self, det: Detections) -> list[Pair[S]]:
-        """Keep a frame; returns the waiting scans it completes."""
+    def add_detections(self, det: Detections, now: float | None = None) -> list[Pair[S]]:
+        """Keep a frame arriving at wall clock ``now``; returns the waiting scans it completes."""
         stamp = det.header.stamp
+        if now is not None:
+            self.delays.frame(now - stamp)
+            self._last_frame = now
         if self._frames and stamp < self._newest() - self.buffer_s:
             self._frames.clear()  # the source restarted (a replay looping): old frames are void
             self.resets += 1
@@ -94,23 +146,27 @@ class FrameSync(Generic[S]):
     def add_scan(self, scan: S, now: float) -> list[Pair[S]]:
         """Queue a scan; returns the pairs that are final now (this scan's included if so)."""
         stamp = scan.header.stamp
+        self.delays.scan(now - stamp)
+        if self._first_scan is None:
+            self._first_scan = now
         out: list[Pair[S]] = []
         if self._waiting and stamp < self._waiting[-1].scan.header.stamp - self.buffer_s:
             self.resets += 1  # time went back: the old scans will never be matched
             out = [Pair(w.scan, None, "overflow") for w in self._waiting]
             self._waiting.clear()
-        self._waiting.append(_Waiting(scan, now))
+        wait, reason = self.wait_s(now)
+        self._waiting.append(_Waiting(scan, now + wait, reason))
         while len(self._waiting) > self.max_waiting:
             out.append(Pair(self._waiting.popleft().scan, None, "overflow"))
-        return out + self._settle()
+        return out + self._settle() + self.expire(now)
 
     def expire(self, now: float) -> list[Pair[S]]:
-        """Scans that waited longer than the timeout, fused with what there is."""
+        """Scans whose wait is over, fused with what there is."""
         out = []
-        while self._waiting and now - self._waiting[0].since >= self.timeout:
+        while self._waiting and now >= self._waiting[0].deadline:
             w = self._waiting.popleft()
             frame = self._best(w.scan.header.stamp)
-            out.append(Pair(w.scan, frame, "matched" if frame is not None else "timeout"))
+            out.append(Pair(w.scan, frame, "matched" if frame is not None else w.reason))
         return out
 
     def waiting(self) -> int:

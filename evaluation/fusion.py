@@ -48,6 +48,7 @@ from common.messages import (
     Detection,
     Detections,
     FusedObject,
+    FusedObjects,
     Header,
     Plane,
 )
@@ -207,6 +208,29 @@ def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
             assert result.objects is not None
             preds = predictions(result.objects.objects, fi.detections.detections)
             score(fi.targets, preds, scores[modality], crit)
+    return scores
+
+
+def live_scores(root: Path, published: Iterable[tuple[int, FusedObjects, Sequence[Detection]]],
+                criteria: Criteria | None = None) -> dict[str, ClassScore]:
+    """camera+lidar scores of what a live pipeline published while replaying ``root``.
+
+    Each item is (the number of LiDAR points of the scan it was fused from, the
+    FusedObjects, the frame's detections or none): KITTI scans differ in point count, which
+    names the frame without trusting stamps. Scored as :func:`evaluate` scores its
+    ``camera+lidar`` run, so the two are comparable (``bench/pipeline.py``: live = offline).
+    """
+    crit = criteria or Criteria()
+    frames: dict[int, list[Target]] = {}
+    for frame in iter_object_frames(root):
+        if frame.label_path is not None:
+            points = frame.points()
+            frames[len(points)] = targets(frame, points, frame.calibration(),
+                                          max_range=crit.max_range, min_points=crit.min_points)
+    scores = {c: ClassScore() for c in CLASSES}
+    for n_points, fused, dets in published:
+        if n_points in frames:
+            score(frames[n_points], predictions(fused.objects, dets), scores, crit)
     return scores
 
 

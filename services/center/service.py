@@ -208,6 +208,9 @@ class Center:
                     report_id=report.report_id, stored=True, duplicate=res.duplicate)
                 q.reply(q.key, encode(ack), ACK_ENCODING)
                 self.node.count("duplicates" if res.duplicate else "stored")
+                age = ack.header.stamp - report.header.stamp
+                if not res.duplicate and 0.0 <= age < 60.0:  # a live robot on this clock
+                    self.node.timing("sensor_to_stored_ms", age * 1e3)
 
     def _ingest_alone(self, report: Report) -> Ingested | str:
         try:

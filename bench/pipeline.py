@@ -5,9 +5,10 @@ router and the center, a robot router, lidar, vision, fusion and uplink, each it
 process on 127.0.0.1), and a replay of a KITTI folder of ``SARBOT_DATA`` looped at
 ``--rate`` Hz in place of the drivers. After the first FusedObjects and ``--warmup``
 seconds it measures for ``--seconds`` and prints one JSON object: ``fused_rate_hz``,
-``camera_share`` (share of FusedObjects fused with a camera frame), latency from sensor
-stamp to FusedObjects (p50/p90/p99) and to the report stored at the center (p50/p99, the
-center's ``sensor_to_stored_ms``), frames dropped by policy per service and subscription,
+``camera_share`` (share of FusedObjects fused with a camera frame), latency from the 3D
+scan's publication to its FusedObjects (p50/p90/p99, both seen here) and from the sensor
+stamp to the report stored at the center (p50/p99, the center's ``sensor_to_stored_ms``),
+frames dropped by policy per service and subscription,
 each service's CPU % over the window and peak RSS, per-stage timings (p50, p99 ms), the
 load of the machine, and ``live_vs_offline``: the camera+lidar accuracy of what the live
 pipeline published beside ``sarbot eval fusion``'s offline figure on the same folder.
@@ -36,7 +37,7 @@ from common import keys  # noqa: E402
 from common.codec import decode  # noqa: E402
 from common.config import NodeSettings  # noqa: E402
 from common.data import data_root  # noqa: E402
-from common.messages import DEFAULT_ROBOT_ID, Detection, Detections, FusedObjects, PointCloud  # noqa: E402
+from common.messages import DEFAULT_ROBOT_ID, Detection, Detections, FusedObjects  # noqa: E402
 from common.net import free_port  # noqa: E402
 from common.node import open_session  # noqa: E402
 from services.launcher.cli import UpSettings, endpoint, plan  # noqa: E402
@@ -50,25 +51,18 @@ SERVICES = ("lidar", "vision", "fusion", "uplink", "center")
 
 class Capture:
     """What the live pipeline published, kept to score it: fused objects with the point
-    count of their scan and the detections of their frame (matched by stamp)."""
+    count of their scan (the probe saw it) and the detections of their frame (by stamp)."""
 
-    def __init__(self, session: zenoh.Session, robot: str) -> None:
+    def __init__(self, session: zenoh.Session, robot: str, probe: PipelineProbe) -> None:
         self._lock = threading.Lock()
+        self._probe = probe
         self.on = False
-        self.points: dict[float, int] = {}
         self.detections: dict[float, Detections] = {}
-        self.fused: list[FusedObjects] = []
+        self.fused: list[tuple[int, FusedObjects]] = []
         self._subs = [
-            session.declare_subscriber(keys.LIDAR3D_POINTS.key(robot=robot, lidar="*"),
-                                       self._on_points),
             session.declare_subscriber(keys.DETECTIONS.key(robot=robot), self._on_detections),
             session.declare_subscriber(keys.FUSED_OBJECTS.key(robot=robot), self._on_fused),
         ]
-
-    def _on_points(self, sample: zenoh.Sample) -> None:
-        cloud = decode(sample.payload.to_bytes(), PointCloud)
-        with self._lock:
-            self.points[cloud.header.stamp] = len(cloud.points)
 
     def _on_detections(self, sample: zenoh.Sample) -> None:
         det = decode(sample.payload.to_bytes(), Detections)
@@ -78,8 +72,10 @@ class Capture:
     def _on_fused(self, sample: zenoh.Sample) -> None:
         if self.on:
             msg = decode(sample.payload.to_bytes(), FusedObjects)
-            with self._lock:
-                self.fused.append(msg)
+            n = self._probe.points_of(msg.header.stamp)
+            if n is not None:
+                with self._lock:
+                    self.fused.append((n, msg))
 
     def close(self) -> None:
         for sub in self._subs:
@@ -87,12 +83,10 @@ class Capture:
 
     def published(self) -> list[tuple[int, FusedObjects, Sequence[Detection]]]:
         with self._lock:
-            out = []
-            for f in self.fused:
-                n = self.points.get(f.header.stamp)
+            out: list[tuple[int, FusedObjects, Sequence[Detection]]] = []
+            for n, f in self.fused:
                 det = self.detections.get(f.header.stamp) if f.camera_used else None
-                if n is not None:
-                    out.append((n, f, det.detections if det is not None else []))
+                out.append((n, f, det.detections if det is not None else []))
             return out
 
     def model(self) -> str | None:
@@ -137,13 +131,18 @@ def run(folder: Path, rate: float, seconds: float, warmup: float, config: Path |
     with log_path.open("w") as log:
         sup = Supervisor(plan("all", settings, config), out=log, color=False)
         sup.start()
+        give_up = threading.Timer(60.0, (stop := threading.Event()).set)  # the router starting
+        give_up.start()
         session = open_session(NodeSettings.build({
-            "connect": [endpoint(settings.router_host, settings.robot_port)], "log_level": "ERROR"}))
-        assert session is not None
+            "connect": [endpoint(settings.router_host, settings.robot_port)], "log_level": "ERROR"}), stop)
+        give_up.cancel()
+        if session is None:
+            sup.stop()
+            raise SystemExit(f"the robot router did not answer within 60 s; see {log_path}")
         try:
             pids = {name: pid for name in SERVICES if (pid := sup.pid(name)) is not None}
             probe = PipelineProbe(session, robot, pids)
-            capture = Capture(session, robot)
+            capture = Capture(session, robot, probe)
             deadline = time.monotonic() + 120.0  # model loading, calibration, first frames
             while probe.fused_seen() == 0 and time.monotonic() < deadline:
                 sup.poll()

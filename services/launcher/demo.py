@@ -4,7 +4,9 @@ Starts a server side (router, center) and a robot side (router, lidar, vision, f
 uplink, and a replay of the synthetic disaster site standing in for the drivers), each
 service its own OS process talking only through zenoh; shows progress while the site is
 replayed; then prints what the control center knows and checks it against the scene's
-ground truth. Exits 0 only if the center got every person of the scene.
+ground truth. Exits 0 only if the center got every person of the scene. ``--json`` adds a
+``pipeline`` block: the real-time figures of :mod:`services.launcher.probe`, measured from
+the first fused scan to the end of the replay.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from common.messages import DEFAULT_ROBOT_ID
 from common.net import free_port
 from common.node import get, open_session
 from services.launcher.cli import UpSettings, endpoint, plan
+from services.launcher.probe import PipelineProbe
 from services.launcher.supervisor import Supervisor
 
 #: A victim within this distance (m, site frame) of a person of the scene counts as found.
@@ -151,6 +154,10 @@ def main(argv: list[str] | None = None) -> int:
         if session is None:
             return 130
         replay = sup.child("replay")
+        probe = PipelineProbe(session, args.robot_id, {
+            n: pid for n in (*settings.robot_services, *settings.server_services)
+            if (pid := sup.pid(n)) is not None})
+        measuring = False
         stats: dict[str, Any] | None = None
         last_change, last_count = time.monotonic(), -1
         while not stop.is_set():
@@ -164,6 +171,11 @@ def main(argv: list[str] | None = None) -> int:
             if stored != last_count:
                 last_change, last_count = now, stored
             elapsed = now - t0
+            if not measuring and replay.state == "running" and probe.fused_seen():
+                probe.start()  # from the first fused scan to the end of the replay
+                measuring = True
+            elif measuring and replay.state != "running" and "pipeline" not in result:
+                result["pipeline"] = probe.stop()
             if replay.state == "running":
                 msg = f"replaying the site {bar(elapsed, expected_s + 8)}  reports at center: {stored}"
             else:
@@ -173,6 +185,8 @@ def main(argv: list[str] | None = None) -> int:
                 break
             stop.wait(0.5)
         print(file=err)
+        if measuring and "pipeline" not in result:
+            result["pipeline"] = probe.stop()
         for name in VIEWS:
             data = query(session, keys.center(name) + "?limit=1000") or {"items": []}
             result[name] = data.get("items", [])

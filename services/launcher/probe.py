@@ -1,11 +1,13 @@
 """Real-time figures of a running pipeline: fused rate, camera share, latencies, drops, CPU, RSS.
 
 Shared by ``bench/pipeline.py`` (KITTI) and ``sarbot demo --json`` (the synthetic site), so
-both report the same fields. It watches from outside, as an operator would: a subscriber on
-FusedObjects (latency = receive time − sensor stamp, which holds because replay stamps with
-this machine's clock), the services' own stats queryables (frames each subscription
-dropped by policy, the center's ``sensor_to_stored_ms``), and ``/proc`` for each process's
-CPU time and peak resident memory.
+both report the same fields. It watches from outside, as an operator would: subscribers on
+the 3D scans and on FusedObjects (latency = when the FusedObjects came − when the scan of
+its stamp came, both on this process's clock, so it holds whatever the sensor clock: the
+synthetic site's stamps are not this machine's time), the services' own stats queryables
+(frames each subscription dropped by policy, the center's ``sensor_to_stored_ms``, which
+needs stamps on this machine's clock as KITTI replay gives), and ``/proc`` for each
+process's CPU time and peak resident memory.
 """
 
 from __future__ import annotations
@@ -23,13 +25,15 @@ import zenoh
 
 from common import keys
 from common.codec import decode
-from common.messages import FusedObjects, ServiceStats
+from common.messages import FusedObjects, PointCloud, ServiceStats
 from common.node import get
 
 #: camera_state of a FusedObjects fused without a camera frame (the fusion's ``pairs_*``
 #: counters say why: no frame within the slop, timeout, camera late or silent).
 NO_FRAME = "no_frame"
 _TICK = os.sysconf("SC_CLK_TCK")
+#: Scans remembered to pair FusedObjects with (a few seconds at 10–20 Hz).
+SCANS_KEPT = 100
 
 
 def cpu_seconds(pid: int) -> float | None:
@@ -70,6 +74,7 @@ def _quantiles(values: list[float]) -> dict[str, float | None]:
 class _Window:
     latencies: list[float] = field(default_factory=list)
     states: Counter[str] = field(default_factory=Counter)
+    unpaired: int = 0  # FusedObjects whose scan this probe did not see
 
 
 class PipelineProbe:
@@ -86,16 +91,38 @@ class PipelineProbe:
         self._cpu0: dict[str, float | None] = {}
         self._cpu1: dict[str, float | None] = {}
         self._load: list[float] = []
-        self._sub = session.declare_subscriber(keys.fused_objects(robot_id), self._on_fused)
+        self._scans: dict[float, tuple[float, int]] = {}  # stamp → (arrival, number of points)
+        self._subs = [
+            session.declare_subscriber(keys.LIDAR3D_POINTS.key(robot=robot_id, lidar="*"), self._on_scan),
+            session.declare_subscriber(keys.fused_objects(robot_id), self._on_fused),
+        ]
+
+    def _on_scan(self, sample: zenoh.Sample) -> None:
+        arrival = time.monotonic()
+        cloud = decode(sample.payload.to_bytes(), PointCloud)
+        with self._lock:
+            self._scans[cloud.header.stamp] = (arrival, len(cloud.points))
+            while len(self._scans) > SCANS_KEPT:
+                del self._scans[next(iter(self._scans))]
 
     def _on_fused(self, sample: zenoh.Sample) -> None:
-        received = time.time()
+        received = time.monotonic()
         msg = decode(sample.payload.to_bytes(), FusedObjects)
         with self._lock:
             self._seen += 1
+            scan = self._scans.get(msg.header.stamp)
             if self._window is not None:
-                self._window.latencies.append((received - msg.header.stamp) * 1e3)
                 self._window.states[msg.camera_state] += 1
+                if scan is None:
+                    self._window.unpaired += 1
+                else:
+                    self._window.latencies.append((received - scan[0]) * 1e3)
+
+    def points_of(self, stamp: float) -> int | None:
+        """How many points the scan of ``stamp`` had (names a KITTI frame), if it was seen."""
+        with self._lock:
+            scan = self._scans.get(stamp)
+        return None if scan is None else scan[1]
 
     def fused_seen(self) -> int:
         """FusedObjects received so far (warm-up included): has the pipeline started?"""
@@ -116,7 +143,8 @@ class PipelineProbe:
         self._load = loadavg()
         with self._lock:
             window, self._window = self._window or _Window(), None
-        self._sub.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
         return self._result(window, self._stats())
 
     def _stats(self) -> dict[str, ServiceStats]:
@@ -131,7 +159,7 @@ class PipelineProbe:
 
     def _result(self, w: _Window, stats: dict[str, ServiceStats]) -> dict[str, Any]:
         seconds = max(1e-6, self._t1 - self._t0)
-        n = len(w.latencies)
+        n = sum(w.states.values())
         used = n - w.states[NO_FRAME]
         services: dict[str, Any] = {}
         for name, pid in self.pids.items():
@@ -161,6 +189,7 @@ class PipelineProbe:
             "camera_states": dict(w.states),
             "fusion_pairs": pairs,
             "latency_objects_ms": _quantiles(w.latencies),
+            "unpaired_fused": w.unpaired,
             "latency_stored_ms": stored,
             "services": services,
             "loadavg": self._load,

@@ -6,21 +6,15 @@ projection and matching alone, beside ``baseline_p50_ms``: paper 002's associati
 would write it (each cluster's centroid projected with ``common.geometry.project``, the
 nearest box centre within 50 px taken greedily, in Python loops). ``*_correct`` is the share
 of clusters paired with their own box, on crowded frames where objects overlap in the image.
-With ``--e2e`` it also measures the latency from sensor stamp to FusedObjects with replay
-(KITTI at 10 Hz), lidar, vision and fusion as separate processes (about 40 s).
+The whole pipeline in real time (every stage its own process) is ``bench/pipeline.py``.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
-import os
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -31,7 +25,6 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common import keys  # noqa: E402
 from common.geometry import project  # noqa: E402
 from common.messages import (  # noqa: E402
     DEFAULT_ROBOT_ID,
@@ -166,92 +159,10 @@ def step_bench() -> dict[str, object]:
     }
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def e2e(seconds: float = 25.0, warmup: float = 8.0, extra: dict[str, list[str]] | None = None
-        ) -> dict[str, object]:
-    """Latency from sensor stamp to FusedObjects with every stage its own process.
-
-    Replay plays ``data_root()/kitti/object`` at 10 Hz in a loop (stamps are this machine's
-    clock), through a router, to the lidar, vision and fusion services; a subscriber here
-    takes ``receive time − header stamp`` of each FusedObjects after ``warmup`` seconds.
-    ``extra`` adds command-line flags per service.
-    """
-    import zenoh
-
-    from common.codec import decode
-    from common.config import NodeSettings
-    from common.data import data_root
-    from common.messages import FusedObjects
-    from common.node import open_session
-
-    port = _free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    py = [sys.executable, "-m"]
-    procs = [subprocess.Popen([*py, "services.router", "--listen", ep], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)]
-    late: list[float] = []
-    states: dict[str, int] = {}
-    try:
-        time.sleep(1.5)
-        for svc in ("fusion", "lidar", "vision"):
-            flags = (extra or {}).get(svc, [])
-            procs.append(subprocess.Popen([*py, f"services.{svc}", "--connect", ep, "--log-level", "WARNING",
-                                           *flags],
-                                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                          start_new_session=True))
-        session = open_session(NodeSettings.build({"connect": [ep], "log_level": "WARNING"}))
-        assert session is not None
-        t0 = time.monotonic()
-
-        def on(sample: zenoh.Sample) -> None:
-            msg = decode(sample.payload.to_bytes(), FusedObjects)
-            if time.monotonic() - t0 > warmup:
-                late.append((time.time() - msg.header.stamp) * 1e3)
-                states[msg.camera_state] = states.get(msg.camera_state, 0) + 1
-
-        sub = session.declare_subscriber(keys.fused_objects(DEFAULT_ROBOT_ID), on)
-        time.sleep(3.0)  # the services load their models and subscribe
-        procs.append(subprocess.Popen(
-            [*py, "services.replay", "--source", str(data_root() / "kitti" / "object"), "--loop",
-             "--no-progress", "--connect", ep, "--log-level", "WARNING"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True))
-        t0 = time.monotonic()
-        time.sleep(seconds)
-        sub.undeclare()
-        session.close()
-    finally:
-        for p in procs:
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-    measured = seconds - warmup
-    return {
-        "messages": len(late), "rate_hz": round(len(late) / measured, 2),
-        "latency_p50_ms": round(float(np.median(late)), 1) if late else None,
-        "latency_p90_ms": round(float(np.percentile(late, 90)), 1) if late else None,
-        "camera_states": states, "cpus": os.cpu_count(), "flags": extra or {},
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--e2e", action="store_true", help="also the multi-process latency (~40 s)")
-    parser.add_argument("--fusion-flags", default="", help="extra flags for the fusion service")
-    parser.add_argument("--vision-flags", default="", help="extra flags for the vision service")
-    args = parser.parse_args(argv)
-    result = step_bench()
-    if args.e2e:
-        result["e2e"] = e2e(extra={"fusion": args.fusion_flags.split(), "vision": args.vision_flags.split()})
-    print(json.dumps(result))
+    parser.parse_args(argv)
+    print(json.dumps(step_bench()))
     return 0
 
 

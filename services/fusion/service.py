@@ -3,10 +3,10 @@
 Waits for the robot's calibration (the runtime's :meth:`common.node.Node.calibration`: a
 ``get`` on ``sar/<robot>/calib``, retried and logged until answered, then followed), then
 subscribes to the perception and sensor streams and runs
-:class:`services.fusion.core.Fusion` on them, one handler at a time. Scans wait for their camera frame only as long as the camera's observed lag
-behind them (at most ``sync_timeout``; a runtime timer releases them), and not at all when
-no frame can come in time (a detector slower than that, or no camera): see
-:class:`services.fusion.sync.FrameSync`.
+:class:`services.fusion.core.Fusion` on them, one handler at a time. Scans wait for their
+camera frame only as long as the camera's observed lag behind them (at most
+``sync_timeout``; a runtime timer releases them), and not at all when no frame can come in
+time (a detector slower than that, or no camera): see :class:`services.fusion.sync.FrameSync`.
 """
 
 from __future__ import annotations

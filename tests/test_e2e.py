@@ -123,3 +123,8 @@ def test_demo_reports_the_synthetic_sites_people_openings_and_hazards(tmp_path: 
             assert any(abs(o["width"] - door.clear_width) <= 0.1 for o in near), (door, near)
     assert any(h["label"] in ("collapsed_ceiling", "low_clearance") for h in out["hazards"])
     assert np.isfinite([v["position"][0] for v in out["victims"]]).all()
+    pipe = out["pipeline"]  # the real-time figures, measured while the site played
+    assert pipe["fused_messages"] > 0 and 0.0 <= pipe["camera_share"] <= 1.0
+    assert pipe["latency_objects_ms"]["p50"] > 0
+    assert set(pipe["services"]) == {"lidar", "vision", "fusion", "uplink", "center"}
+    assert all(s["cpu_percent"] is not None and s["peak_rss_mib"] > 0 for s in pipe["services"].values())

@@ -88,7 +88,7 @@ services:
     <<: *robot-service
     # A recording (or the synthetic site) in place of the drivers. REPLAY_SOURCE is a path
     # under /recordings (RECORDINGS, mounted read-only) or sim:SCENE.yaml.
-    command: [run, replay, --source, "${REPLAY_SOURCE:-sim:/app/deploy/scenes/default.yaml}"]
+    command: [run, replay, --source, "${REPLAY_SOURCE:-sim:default.yaml}"]
     restart: on-failure
     volumes:
       - *robot-secrets

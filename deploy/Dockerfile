@@ -28,7 +28,7 @@ RUN pip install --no-deps . \
 # nothing is downloaded at run time (DESIGN §8).
 RUN sarbot models install && sarbot models verify
 
-# Zenoh configs and the synthetic scenes (the replay's default source). Secrets are never
+# Zenoh configs (the synthetic scenes ship inside the sim package). Secrets are never
 # baked in (.dockerignore): they are mounted at /etc/sarbot/secure.
 COPY deploy ./deploy
 

@@ -71,7 +71,7 @@ def test_copied_paths_exist_and_reach_the_build_context() -> None:
         assert (REPO / source).exists(), source
         assert not dockerignored(source), f"{source} is excluded by .dockerignore"
     # What pip needs to build the package, and the replay's default scene.
-    for needed in ("common/keys.py", "services/cli/main.py", "deploy/scenes/default.yaml",
+    for needed in ("common/keys.py", "services/cli/main.py", "services/sim/scenes/default.yaml",
                    "deploy/zenoh/secure/server-router.json5"):
         assert not dockerignored(needed), needed
 

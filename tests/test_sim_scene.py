@@ -149,3 +149,19 @@ def test_path_into_an_obstacle_names_waypoint_and_obstacle() -> None:
         Simulator(scene)
     msg = str(info.value)
     assert "small.yaml: path.waypoints[0]" in msg and "'crate'" in msg
+
+
+def test_scenes_ship_as_package_data_and_load_from_any_folder(tmp_path: Path,
+                                                              monkeypatch: pytest.MonkeyPatch) -> None:
+    """``sarbot demo`` outside the repository: the scenes are in the package, found by bare name."""
+    import tomllib
+
+    repo = Path(__file__).resolve().parent.parent
+    data = tomllib.loads((repo / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    patterns = data.get("services.sim", [])
+    shipped = {p.relative_to(SCENES_DIR.parent) for pat in patterns for p in SCENES_DIR.parent.glob(pat)}
+    assert {p.relative_to(SCENES_DIR.parent) for p in SCENES_DIR.glob("*.yaml")} <= shipped
+    assert SCENES_DIR.parent == repo / "services" / "sim"
+    monkeypatch.chdir(tmp_path)
+    assert Path(load_scene("default.yaml").source) == SCENES_DIR / "default.yaml"
+    assert load_scene("collapsed-ceiling").collapses

@@ -35,7 +35,7 @@ class UpSettings(NodeSettings):
         default=None, description="where the robot's router connects (default: local server port)")
     router_host: str = Field(default="127.0.0.1", description="address the routers listen on")
     source: str | None = Field(
-        default="sim:deploy/scenes/default.yaml",
+        default="sim:default.yaml",
         description="replay source standing in for the drivers; empty: run the drivers")
     replay_args: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="extra arguments for the replay (e.g. --loop)")

@@ -33,7 +33,8 @@ from services.launcher.supervisor import Supervisor
 
 #: A victim within this distance (m, site frame) of a person of the scene counts as found.
 FOUND_WITHIN_M = 1.5
-DEFAULT_SCENE = "deploy/scenes/default.yaml"
+#: A bare name is looked up among the scenes shipped in the sim package, so it works from any folder.
+DEFAULT_SCENE = "default.yaml"
 
 
 

@@ -31,7 +31,7 @@ from pydantic import (
 from common.messages import ID_PATTERN
 
 #: Scene files shipped with the project.
-SCENES_DIR = Path(__file__).resolve().parents[2] / "deploy" / "scenes"
+SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 
 Variant = Literal["day", "night", "smoke"]
 VARIANTS: tuple[str, ...] = ("day", "night", "smoke")

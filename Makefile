@@ -9,15 +9,24 @@ SARBOT := $(VENV)/bin/sarbot
 STAMP := $(VENV)/.sarbot-installed
 MODEL_STAMP := $(VENV)/.sarbot-models
 
-.PHONY: setup models demo test lint bench clean
+.PHONY: setup models demo test lint bench clean lock
+
+# The locks pin every package, with hashes (uv): requirements.lock what the services need (the
+# Dockerfile installs it), requirements-dev.lock that and the test and lint tools (set-up).
+# After changing pyproject.toml's dependencies, run `make lock` and commit both files.
+UV_COMPILE := $(VENV)/bin/uv pip compile pyproject.toml --generate-hashes --universal --python-version 3.11 -q
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml requirements-dev.lock
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m pip install -q --require-hashes -r requirements-dev.lock
+	$(PY) -m pip install -q --no-deps -e .
 	@touch $@
+
+lock: setup
+	$(UV_COMPILE) -o requirements.lock
+	$(UV_COMPILE) --extra dev -o requirements-dev.lock
 
 models: $(MODEL_STAMP)
 

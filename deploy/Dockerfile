@@ -1,5 +1,7 @@
 # One image for every sarbot service, robot side and server side (docker-compose.yml).
 # Build from the repository root: docker build -f deploy/Dockerfile -t sarbot/sarbot:local .
+# Base image: a tag until its digest is pinned (`docker buildx imagetools inspect python:3.11-slim`
+# on a machine that reaches Docker Hub, then FROM python:3.11-slim@sha256:...).
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \
@@ -10,12 +12,10 @@ ENV PYTHONUNBUFFERED=1 \
 
 WORKDIR /app
 
-# Dependencies first, from pyproject.toml alone, so a code change does not reinstall them.
-COPY pyproject.toml README.md ./
-RUN python -c "import tomllib; print('\n'.join(tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies']))" \
-      > /tmp/requirements.txt \
- && pip install -r /tmp/requirements.txt \
- && rm /tmp/requirements.txt
+# Dependencies first, from the lock alone (every version pinned, every file's hash checked),
+# so a code change does not reinstall them. `make lock` regenerates it from pyproject.toml.
+COPY pyproject.toml README.md requirements.lock ./
+RUN pip install --require-hashes -r requirements.lock
 
 COPY common ./common
 COPY services ./services

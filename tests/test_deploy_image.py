@@ -4,9 +4,6 @@ from __future__ import annotations
 
 import fnmatch
 import shlex
-import subprocess
-import sys
-import tomllib
 
 from tests.helpers import REPO
 
@@ -55,6 +52,7 @@ def test_base_image_entrypoint_and_model_cache() -> None:
     assert ("ENTRYPOINT", '["sarbot"]') in ins
     runs = [args for word, args in ins if word == "RUN"]
     assert any("pip install --no-deps ." in r for r in runs), "the image installs this repo"
+    assert any("pip install --require-hashes -r requirements.lock" in r for r in runs), "deps from the lock"
     assert any("sarbot models install" in r for r in runs), "the detector is baked in at build time"
     users = [args for word, args in ins if word == "USER"]
     assert users and users[-1] != "root", "services do not run as root"
@@ -66,7 +64,7 @@ def test_copied_paths_exist_and_reach_the_build_context() -> None:
         if word == "COPY":
             *sources, _dest = shlex.split(args)
             copied += [s for s in sources if not s.startswith("--")]
-    assert {"pyproject.toml", "README.md", "common", "services", "deploy"} <= set(copied)
+    assert {"pyproject.toml", "README.md", "requirements.lock", "common", "services", "deploy"} <= set(copied)
     for source in copied:
         assert (REPO / source).exists(), source
         assert not dockerignored(source), f"{source} is excluded by .dockerignore"
@@ -83,13 +81,8 @@ def test_secrets_and_local_state_never_reach_the_builder() -> None:
         assert dockerignored(path), path
 
 
-def test_dependency_step_installs_exactly_the_project_dependencies() -> None:
-    """Run the Dockerfile's own requirements one-liner against pyproject.toml."""
-    step = next(args for word, args in instructions()
-                if word == "RUN" and "requirements.txt" in args and "tomllib" in args)
-    tokens = shlex.split(step)
-    assert tokens[:2] == ["python", "-c"]
-    out = subprocess.run([sys.executable, "-c", tokens[2]], cwd=REPO, capture_output=True, text=True,
-                         check=True).stdout.split("\n")
-    wanted = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]["dependencies"]
-    assert [line for line in out if line] == wanted
+def test_dependency_step_installs_the_runtime_lock() -> None:
+    """The image installs requirements.lock, which tests/test_lock.py holds to pyproject.toml."""
+    step = next(args for word, args in instructions() if word == "RUN" and "requirements.lock" in args)
+    assert shlex.split(step) == ["pip", "install", "--require-hashes", "-r", "requirements.lock"]
+

@@ -47,8 +47,23 @@ def evaluate(argv: list[str]) -> int:
     return _call(EVALS[argv[0]], argv[1:])
 
 
+def version() -> str:
+    """The installed distribution's version (pyproject.toml's, when run from a checkout)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("sarbot")
+    except metadata.PackageNotFoundError:
+        import tomllib
+        from pathlib import Path
+
+        pyproject = Path(__file__).resolve().parents[2] / "pyproject.toml"
+        return str(tomllib.loads(pyproject.read_text())["project"]["version"])
+
+
 def _usage() -> str:
-    lines = ["usage: sarbot COMMAND [options]   (sarbot COMMAND --help for each)", "", "commands:"]
+    lines = ["usage: sarbot COMMAND [options]   (sarbot COMMAND --help for each; sarbot --version)", "",
+             "commands:"]
     lines += [f"  {name:<10} {help_}" for name, (_, help_) in COMMANDS.items()]
     return "\n".join(lines)
 
@@ -63,6 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
+        return 0
+    if argv[0] in ("-V", "--version", "version"):
+        print(f"sarbot {version()}")
         return 0
     command, rest = argv[0], argv[1:]
     if command not in COMMANDS:

@@ -230,8 +230,10 @@ def test_map_is_geojson_in_the_site_frame_without_a_geo_origin(store: Store) -> 
     store.ingest([report("victim", pos=(3, 4, 0.5)), report("hazard", pos=(9, 9, 2), label="hole")],
                  now=T0)
     fc = store.map(q())
-    assert fc["type"] == "FeatureCollection" and "sarbot:site" in json.dumps(fc["crs"])
-    coords = sorted(f["geometry"]["coordinates"] for f in fc["features"])
+    # RFC 7946: no crs member; null geometry, so no web map reads site metres as lon/lat
+    assert fc["type"] == "FeatureCollection" and "crs" not in fc and fc["frame"] == "site"
+    assert all(f["geometry"] is None and f["type"] == "Feature" for f in fc["features"])
+    coords = sorted(f["properties"]["site"] for f in fc["features"])
     assert coords == [[3.0, 4.0, 0.5], [9.0, 9.0, 2.0]]
     assert [f["properties"]["kind"] for f in store.map(q(kind="hazard"))["features"]] == ["hazard"]
     json.dumps(fc, allow_nan=False)
@@ -246,7 +248,8 @@ def test_map_uses_lon_lat_with_a_configured_geo_origin(tmp_path: Path) -> None:
     # 200 m north ≈ 0.0018 deg; 100 m east at 47° ≈ 0.00131 deg
     assert lat == pytest.approx(47.0 + 200 / 111_180, abs=2e-5)
     assert lon == pytest.approx(8.0 + 100 / (111_320 * math.cos(math.radians(47))), abs=2e-5)
-    assert s.map(q())["geo_origin"] == [47.0, 8.0]
+    assert s.map(q())["geo_origin"] == [47.0, 8.0] and s.map(q())["frame"] == "wgs84"
+    assert "site" not in f["properties"] and "crs" not in s.map(q())
     s.close()
 
 

@@ -94,9 +94,9 @@ def render(key: str, body: Any, now: float) -> str:
     """Human-readable view of one reply of the center."""
     name = key.split("/")[2] if key.count("/") >= 2 else key
     if isinstance(body, dict) and body.get("type") == "FeatureCollection":
-        rows = [{**f["properties"], "coordinates": f["geometry"]["coordinates"]}
-                for f in body["features"]]
-        frame = "lon, lat" if "geo_origin" in body else "site x, y"
+        rows = [{**f["properties"], "coordinates": (f["geometry"] or {}).get("coordinates")
+                 or f["properties"].get("site")} for f in body["features"]]
+        frame = "lon, lat" if body.get("frame") == "wgs84" else "site x, y metres, no geographic origin"
         head = f"{key}: {len(rows)} features ({frame})"
         return head + ("\n" + table(rows, COLUMNS["map"], now) if rows else "")
     if isinstance(body, dict) and isinstance(body.get("items"), list):

@@ -25,12 +25,13 @@ _OBJECT_COLS = (
     "o.best_report, o.last_report"
 )
 #: One GeoJSON Feature per object; robot ids are single key chunks, so joining them needs no
-#: escaping. Absent state/width/passable/description are null.
+#: escaping. Absent state/width/passable/description are null. ``{geometry}`` is a Point in
+#: [lon, lat, z] with a geographic origin, else null with the site position in ``{site}``.
 _FEATURE_SQL = """
 SELECT o.id, o.sightings, json_object(
     'type', 'Feature', 'id', o.kind || '-' || o.id,
-    'geometry', json_object('type', 'Point', 'coordinates', json_array({coords}, round(o.z, 3))),
-    'properties', json_object(
+    'geometry', {geometry},
+    'properties', json_object({site}
         'kind', o.kind, 'id', o.id, 'label', o.label, 'confidence', o.confidence,
         'sightings', o.sightings, 'robots', json('["' || replace(o.robots, ',', '","') || '"]'),
         'last_seen', o.last_seen, 'state', o.state, 'width', o.width,
@@ -38,6 +39,11 @@ SELECT o.id, o.sightings, json_object(
         'description', nullif(o.description, '')))
 FROM objects o WHERE o.id IN ({ids})
 """
+#: Without a geographic origin: no geometry (RFC 7946 §3.2 allows null, so no map draws a
+#: site position as lon/lat) and the site-frame position as the property ``site``.
+_SITE_GEOMETRY = "json('null')"
+_SITE_PROPERTY = "'site', json_array(round(o.x, 3), round(o.y, 3), round(o.z, 3)), "
+_GEO_GEOMETRY = "json_object('type', 'Point', 'coordinates', json_array({coords}, round(o.z, 3)))"
 #: JSON texts kept (map Features, list items; ~400 B each): emptied when it grows past this.
 _MAX_KEPT = 50_000
 #: Most ``?`` parameters in one statement (SQLite builds before 3.32 allow 999).
@@ -234,7 +240,9 @@ class Queries(StoreBase):
         """A GeoJSON FeatureCollection (JSON text) of every object with a position, newest first.
 
         With a geographic origin, coordinates are [longitude, latitude, z] (RFC 7946);
-        without one they are site-frame [x, y, z] metres and ``crs`` says so. Properties are
+        without one a Feature's geometry is null (RFC 7946 §3.2: no map can place it, or
+        mistake site metres for degrees) and its site-frame [x, y, z] metres are the property
+        ``site``; the foreign member ``frame`` says which (``wgs84`` or ``site``). Properties are
         what a map draws; the per-kind keys give the rest. Features are built by SQLite's
         JSON functions (twice as fast as dicts and ``json.dumps``) and kept: a reply reads
         the ids of the objects it shows and builds only the Features of those that changed.
@@ -251,12 +259,12 @@ class Queries(StoreBase):
         index = self._plan(p.kind, p, "objects_seen" if p.kind else "objects_map")
         head: dict[str, Any] = {"type": "FeatureCollection"}
         if geo is None:
-            head["crs"] = {"type": "name", "properties": {
-                "name": "sarbot:site",
-                "note": "no geographic origin known: coordinates are site-frame x, y, z metres "
-                        "(set geo_origin in the center settings, or send reports with "
-                        "latitude/longitude)"}}
+            head["frame"] = "site"
+            head["note"] = ("no geographic origin known: geometry is null and properties.site is the "
+                            "site-frame [x, y, z] in metres (set geo_origin in the center settings, "
+                            "or send reports with latitude/longitude)")
         else:
+            head["frame"] = "wgs84"
             head["geo_origin"] = [geo.lat, geo.lon]
         conn = self._reader()
         conn.execute("BEGIN")  # one snapshot for the ids and the Features built for them
@@ -286,16 +294,17 @@ class Queries(StoreBase):
         if not missing:
             return [found[oid] for oid, _ in rows]
         if geo is None:
-            coords, coord_args = "round(o.x, 3), round(o.y, 3)", []
+            geometry, site, coord_args = _SITE_GEOMETRY, _SITE_PROPERTY, []
         else:
             lat0, dlat, lon0, dlon = geo.linear()
             lon = "(? + ? * o.x)"
-            coords = (f"round(CASE WHEN {lon} > 180 THEN {lon} - 360 WHEN {lon} < -180 "
-                      f"THEN {lon} + 360 ELSE {lon} END, 8), round(? + ? * o.y, 8)")
-            coord_args = [lon0, dlon] * 5 + [lat0, dlat]
+            geometry = _GEO_GEOMETRY.format(coords=(
+                f"round(CASE WHEN {lon} > 180 THEN {lon} - 360 WHEN {lon} < -180 "
+                f"THEN {lon} + 360 ELSE {lon} END, 8), round(? + ? * o.y, 8)"))
+            site, coord_args = "", [lon0, dlon] * 5 + [lat0, dlat]
         for i in range(0, len(missing), _MAX_VARS):
             chunk = missing[i:i + _MAX_VARS]
-            sql = _FEATURE_SQL.format(coords=coords, ids=",".join("?" * len(chunk)))
+            sql = _FEATURE_SQL.format(geometry=geometry, site=site, ids=",".join("?" * len(chunk)))
             for oid, n, feature in conn.execute(sql, (*coord_args, *chunk)):
                 found[oid] = feature
                 kept["f", oid] = (n, feature)

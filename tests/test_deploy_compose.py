@@ -13,6 +13,7 @@ from typing import Any
 
 import pytest
 
+from services.sim.scene import SCENES_DIR
 from tests.helpers import REPO
 
 COMPOSE_FILE = REPO / "docker-compose.yml"
@@ -109,7 +110,8 @@ def test_replay_stands_in_for_the_drivers_with_a_read_only_recording(tmp_path: P
     assert replay["restart"] == "on-failure", "a finished replay stays finished"
     default = compose_config("robot")["services"]["replay"]["command"]
     source = default[default.index("--source") + 1]
-    assert source.startswith("sim:/app/deploy/") and (REPO / source.removeprefix("sim:/app/")).is_file()
+    # a bare scene name: the image has the scenes as the sim package's data
+    assert source.startswith("sim:") and (SCENES_DIR / source.removeprefix("sim:")).is_file()
 
 
 def test_state_lives_in_named_volumes() -> None:

@@ -18,7 +18,8 @@ import msgpack
 import zenoh
 
 from common.config import ConfigError, NodeSettings
-from common.node import GetReply, get, open_session
+from common.connect import NoRouter, add_wait_argument, router_session
+from common.node import GetReply, get
 
 #: Columns shown for the items of each list query (others: the first item's keys).
 COLUMNS: dict[str, tuple[str, ...]] = {
@@ -135,21 +136,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connect", action="append", help="router endpoint(s), default tcp/127.0.0.1:7447")
     p.add_argument("--config", help="settings file (its connect/zenoh settings are used)")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for replies")
+    add_wait_argument(p)
     args = p.parse_args(argv)
     overrides: dict[str, Any] = {"log_level": "WARNING"}
     if args.connect:
         overrides["connect"] = [e for item in args.connect for e in item.split(",")]
     try:
         settings = NodeSettings.build(overrides, args.config)
-        session = open_session(settings)
-    except ConfigError as exc:
+        session = router_session(settings, args.wait, "sarbot query")
+    except (ConfigError, ValueError) as exc:
         print(f"sarbot query: {exc}", file=sys.stderr)
         return 2
-    except zenoh.ZError:
-        where = ", ".join(settings.connect or ["tcp/127.0.0.1:7447"])
-        print(f"sarbot query: no zenoh router answers at {where}", file=sys.stderr)
-        return 2
-    assert session is not None
+    except NoRouter as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     try:
         replies = get(session, args.selector, timeout=args.timeout)
     except zenoh.ZError as exc:

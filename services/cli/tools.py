@@ -16,8 +16,9 @@ import zenoh
 from common import keys
 from common.codec import DecodeError, decode, kind_from_encoding
 from common.config import ConfigError, NodeSettings
+from common.connect import NoRouter, add_wait_argument, router_session
 from common.messages import KINDS, Message, ServiceStats, kind_schema
-from common.node import GetReply, iter_samples, open_session
+from common.node import GetReply, iter_samples
 from common.node import get as zget
 
 
@@ -26,6 +27,8 @@ def _parser(prog: str, description: str) -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", help="router endpoint(s), default tcp/127.0.0.1:7447")
     p.add_argument("--config", help="settings file")
     p.add_argument("--json", action="store_true", help="machine-readable output")
+    add_wait_argument(p)
+    p.set_defaults(prog=prog)
     return p
 
 
@@ -38,14 +41,9 @@ def _session(args: argparse.Namespace) -> zenoh.Session:
     except ConfigError as exc:
         raise SystemExit(f"error: {exc}") from None
     try:
-        session = open_session(settings)
-    except zenoh.ZError:
-        raise SystemExit(
-            f"error: no zenoh router answers at {', '.join(settings.connect or ['tcp/127.0.0.1:7447'])}"
-            " (start one with 'sarbot router')"
-        ) from None
-    assert session is not None
-    return session
+        return router_session(settings, args.wait, f"sarbot {args.prog}")
+    except NoRouter as exc:
+        raise SystemExit(f"error: {exc}") from None
 
 
 def _stop_on_signal() -> threading.Event:

@@ -7,6 +7,7 @@ import json
 import sys
 
 from common.config import ConfigError
+from common.connect import NoRouter, add_wait_argument, wait_for_router, writable_output
 from common.datasets import DatasetError
 from common.datasets.mcapio import mcap_files, recording_info
 from services.record.info import info_dict, info_table
@@ -21,11 +22,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("keys_arg", nargs="*", metavar="KEYEXPR", help="key expressions, e.g. 'sar/r1/**'")
     p.add_argument("-o", dest="output", default=argparse.SUPPRESS, help="output file (same as --output)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_wait_argument(p)
     args = p.parse_args(sys.argv[1:] if argv is None else argv)
     args.keys = [*getattr(args, "keys", []), *args.keys_arg]
     try:
         settings = RecordSettings.from_args(args, service="record")
-    except ConfigError as exc:
+        writable_output(settings.output)  # before waiting: a typo fails at once
+        wait_for_router(settings, args.wait, "sarbot record")
+    except NoRouter as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except (ConfigError, OSError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return run(settings, as_json=args.json)

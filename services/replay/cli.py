@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from common.config import ConfigError
+from common.connect import NoRouter, add_wait_argument, wait_for_router
 from services.replay.service import ReplaySettings, run
 
 
@@ -18,6 +19,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--robot", dest="robot_id", default=argparse.SUPPRESS,
                    help="robot id of the replayed streams (same as --robot-id)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_wait_argument(p)
     return p
 
 
@@ -27,7 +29,11 @@ def main(argv: list[str] | None = None) -> int:
         args.source = args.source_arg
     try:
         settings = ReplaySettings.from_args(args, service="replay")
-    except ConfigError as exc:
+        wait_for_router(settings, args.wait, "sarbot replay")
+    except NoRouter as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     return run(settings, as_json=args.json)

@@ -33,6 +33,7 @@ import numpy as np
 
 from common.geometry import iou_matrix
 from common.messages import Box2D
+from common.progress import track
 from services.vision.floor import FloorConfig, FloorPlane, assess_floor
 
 if TYPE_CHECKING:
@@ -207,7 +208,7 @@ def samples(sim: Simulator, stride: int) -> Iterator[tuple[np.ndarray, FloorTrut
     tops = {o.id: o.top_height for o in sim.ground_truth().obstacles}
     objects = [(o.id, o.category, o.owner) for o in sim.world.objects]
     size = (sim.camera.cfg.width, sim.camera.cfg.height)
-    for i in range(0, sim.n_frames, stride):
+    for i in track(range(0, sim.n_frames, stride), "sarbot eval floor: frames"):
         frame = sim.frame(i)
         image = cv2.imdecode(np.frombuffer(frame.image.data, np.uint8), cv2.IMREAD_COLOR)
         if image is None:

@@ -51,6 +51,7 @@ from common.messages import (
     Header,
     Plane,
 )
+from common.progress import track
 from evaluation.kitti import Target, targets
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
@@ -171,7 +172,7 @@ def frame_inputs(root: Path, detect: Any, criteria: Criteria) -> Iterable[FrameI
     from services.vision.quality import assess
 
     lidar_params = LidarParams()
-    for seq, frame in enumerate(iter_object_frames(root)):
+    for seq, frame in enumerate(track(list(iter_object_frames(root)), "sarbot eval fusion: frames")):
         if frame.label_path is None:
             continue
         calib = frame.calibration()

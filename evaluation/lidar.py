@@ -28,6 +28,7 @@ from common.datasets.kitti import (
     iter_object_frames,
     plane_in_velo,
 )
+from common.progress import track
 from evaluation.kitti import Target, targets
 from services.lidar.ground import PlaneFit
 from services.lidar.params import LidarParams
@@ -126,7 +127,7 @@ def evaluate(
     min_points: int = 20, radius: float = 1.0,
 ) -> Report:
     report = Report(radius=radius)
-    for frame in iter_object_frames(root):
+    for frame in track(list(iter_object_frames(root)), "sarbot eval lidar: frames"):
         evaluate_frame(frame, params or LidarParams(), max_range=max_range,
                        min_points=min_points, report=report)
     return report

@@ -50,6 +50,7 @@ from scipy.optimize import linear_sum_assignment
 
 from common.geometry import iou_matrix, transform
 from common.messages import DEFAULT_ROBOT_ID, Calibration, Clusters, FusedObject, Plane
+from common.progress import track
 from services.fusion.core import Fusion
 from services.fusion.openings import Beams, door_state, prepare, wall_gaps
 from services.fusion.params import FusionParams
@@ -374,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     crit, params = Criteria(), FusionParams()
     results = {name: run(name, args.stride, args.frames, params, crit, detector)
-               for name in (args.only or SCENARIOS)}
+               for name in track(list(args.only or SCENARIOS), "sarbot eval scenarios: scenarios")}
     out = {"scenarios": results, "targets": summary(results),
            "criteria": {k: v for k, v in vars(crit).items() if not math.isnan(v)}}
     if args.json:

@@ -23,6 +23,7 @@ from common.datasets import DatasetError
 from common.datasets.kitti import KittiLabel, iter_object_frames
 from common.geometry import iou_matrix
 from common.messages import Detection
+from common.progress import track
 from evaluation.kitti import GT_TYPES, coverage_matrix, split_labels
 
 #: Evaluated class → COCO labels that detect it.
@@ -98,7 +99,7 @@ def evaluate(
 
 def kitti_frames(root: Path) -> Iterable[tuple[str, np.ndarray, Sequence[KittiLabel]]]:
     """(name, image, labels) of every labelled frame of a KITTI object folder."""
-    for frame in iter_object_frames(root):
+    for frame in track(list(iter_object_frames(root)), "sarbot eval vision: frames"):
         if frame.label_path is not None:
             yield frame.name, frame.image(), frame.labels()
 

@@ -1,10 +1,14 @@
 """sarbot recordings in MCAP: one channel per key, msgpack messages, JSON Schema per kind.
 
 A file describes itself: each channel's ``message_encoding`` is ``msgpack`` and its schema
-(``encoding: jsonschema``, name = the message kind) is the kind's JSON Schema, so any MCAP
-tool can list and decode it. ``log_time`` is when the recorder received a sample and
-``publish_time`` the sample's header stamp, both integer nanoseconds. Payloads are stored
-byte for byte as they travelled.
+(``encoding: jsonschema``, name = the message kind) is :func:`wire_schema`: a JSON Schema of
+the *decoded msgpack payload* itself, ``[magic, kind, version, body, bin0, bin1, ...]``, in
+which an array is ``{dtype, shape, buf: i}`` (marked ``x-sarbot-array``; its raw
+little-endian C-order bytes are payload item ``4 + i``) and a bytes field a msgpack bin
+(marked ``x-msgpack: bin``). docs/formats/mcap.md states the rule; with it and the schema a
+reader in any language decodes every message. ``log_time`` is when the recorder received a
+sample and ``publish_time`` the sample's header stamp, both integer nanoseconds. Payloads are
+stored byte for byte as they travelled.
 """
 
 from __future__ import annotations
@@ -19,15 +23,65 @@ from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from common.codec import decode
+from common.codec import MAGIC, decode
 from common.datasets import DatasetError
 from common.datasets.textlog import Bad
-from common.messages import Message
+from common.messages import Message, kind_schema
 
 PROFILE = "sarbot"
 MESSAGE_ENCODING = "msgpack"
 SCHEMA_ENCODING = "jsonschema"
 COMPRESSION = {"zstd": CompressionType.ZSTD, "none": CompressionType.NONE}
+
+
+#: ``x-sarbot-wire`` of :func:`wire_schema`: the rule's name and revision (docs/formats/mcap.md).
+WIRE = "sarbot-msgpack/1"
+
+
+def _wire(node: Any) -> Any:
+    """The JSON-mode schema of a body rewritten to the msgpack form (arrays by buffer index,
+    bytes as bins)."""
+    if isinstance(node, list):
+        return [_wire(n) for n in node]
+    if not isinstance(node, dict):
+        return node
+    props = node.get("properties", {})
+    if node.get("required") == ["dtype", "shape", "data"] and props.get("data", {}).get("contentEncoding"):
+        return {
+            **{k: v for k, v in node.items() if k not in ("properties", "required", "description")},
+            "x-sarbot-array": True,
+            "description": (node.get("description", "numpy array").split(";")[0]
+                            + "; its bytes are payload item 4 + buf (a msgpack bin): raw, "
+                            "little-endian, C order, len = prod(shape) * itemsize"),
+            "properties": {"dtype": props["dtype"], "shape": props["shape"],
+                           "buf": {"type": "integer", "minimum": 0,
+                                   "description": "index of the bin after the body"}},
+            "required": ["dtype", "shape", "buf"],
+        }
+    if node.get("type") == "string" and str(node.get("format", "")).startswith("base64"):
+        kept = {k: v for k, v in node.items() if k not in ("type", "format", "maxLength")}
+        return {**kept, "x-msgpack": "bin", "description": "raw bytes: a msgpack bin"}
+    return {k: _wire(v) for k, v in node.items()}
+
+
+def wire_schema(kind: type[Message]) -> dict[str, Any]:
+    """JSON Schema (2020-12) of a kind's msgpack payload exactly as stored (see the module doc)."""
+    body = _wire(kind_schema(kind))
+    defs = body.pop("$defs", {})
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": kind.KIND,
+        "description": (f"msgpack array [magic, kind, version, body, bin...]; body is the {kind.KIND} "
+                        "message; every x-sarbot-array in it names the bin that holds its bytes"),
+        "type": "array",
+        "prefixItems": [{"const": MAGIC}, {"const": kind.KIND}, {"const": kind.VERSION}, body],
+        "items": {"x-msgpack": "bin", "description": "array buffers, in buf order"},
+        "minItems": 4,
+        "$defs": defs,
+        "x-sarbot-kind": kind.KIND,
+        "x-sarbot-version": kind.VERSION,
+        "x-sarbot-wire": WIRE,
+    }
 
 
 def payload_info(payload: bytes) -> tuple[type[Message], float]:
@@ -50,10 +104,11 @@ class McapWriter:
     """Writes sarbot samples into MCAP, starting a new file past ``split_bytes`` of payload or
     ``split_seconds`` of log time (parts are named by :func:`rotated_path`).
 
-    ``schema_of(kind)`` gives the JSON Schema stored for each kind.
+    ``schema_of(kind)`` gives the JSON Schema stored for each kind (:func:`wire_schema`).
     """
 
-    def __init__(self, path: str | Path, schema_of: Callable[[type[Message]], dict[str, Any]], *,
+    def __init__(self, path: str | Path,
+                 schema_of: Callable[[type[Message]], dict[str, Any]] = wire_schema, *,
                  split_bytes: int | None = None, split_seconds: float | None = None,
                  compression: str = "zstd", metadata: dict[str, str] | None = None) -> None:
         if compression not in COMPRESSION:
@@ -108,7 +163,7 @@ class McapWriter:
                 sid = writer.register_schema(kind.KIND, SCHEMA_ENCODING, data)
                 self._schemas[kind.KIND] = sid
             cid = writer.register_channel(key, MESSAGE_ENCODING, sid,
-                                          {"kind": kind.KIND, "version": str(kind.VERSION)})
+                                          {"kind": kind.KIND, "version": str(kind.VERSION), "wire": WIRE})
             self._channels[key] = cid
         return cid
 

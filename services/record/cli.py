@@ -14,16 +14,20 @@ from services.record.info import info_dict, info_table
 from services.record.service import RecordSettings, run
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``sarbot record``: record until Ctrl-C (or ``--duration``/``--max-messages``)."""
+def parser() -> argparse.ArgumentParser:
     p = RecordSettings.parser(prog="sarbot record", description=(
-        "Record typed samples of key expressions into MCAP (msgpack messages, each kind's JSON "
-        "Schema as its schema), one channel per key, rotating by size or duration."))
+        "Record typed samples of key expressions into MCAP (msgpack messages, each described by "
+        "its wire JSON Schema, docs/formats/mcap.md), one channel per key, rotating by size or duration."))
     p.add_argument("keys_arg", nargs="*", metavar="KEYEXPR", help="key expressions, e.g. 'sar/r1/**'")
     p.add_argument("-o", dest="output", default=argparse.SUPPRESS, help="output file (same as --output)")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     add_wait_argument(p)
-    args = p.parse_args(sys.argv[1:] if argv is None else argv)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``sarbot record``: record until Ctrl-C (or ``--duration``/``--max-messages``)."""
+    args = parser().parse_args(sys.argv[1:] if argv is None else argv)
     args.keys = [*getattr(args, "keys", []), *args.keys_arg]
     try:
         settings = RecordSettings.from_args(args, service="record")

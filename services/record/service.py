@@ -14,14 +14,13 @@ from pydantic_settings import NoDecode
 
 from common.config import NodeSettings
 from common.datasets.mcapio import McapWriter, recording_info
-from common.messages import kind_schema
 from common.node import Node
 from services.record.info import info_table
 from services.record.recorder import Recorder
 
 
 class RecordSettings(NodeSettings):
-    """Record key expressions into MCAP (msgpack messages, JSON Schema per kind)."""
+    """Record key expressions into MCAP (msgpack messages, each described by its wire JSON Schema)."""
 
     keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="key expressions")
     output: Path = Field(default=Path("recording.mcap"), description="MCAP file to write")
@@ -45,7 +44,7 @@ def run(settings: RecordSettings, as_json: bool = False, out: TextIO | None = No
         print("error: give at least one key expression to record", file=sys.stderr)
         return 2
     split = int(settings.split_size_mb * 1e6) if settings.split_size_mb else None
-    writer = McapWriter(settings.output, kind_schema, split_bytes=split,
+    writer = McapWriter(settings.output, split_bytes=split,
                         split_seconds=settings.split_duration, compression=settings.compression,
                         metadata={"keyexprs": ",".join(settings.keys), "robot_id": settings.robot_id})
     with Node("record", settings) as node:

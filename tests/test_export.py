@@ -52,7 +52,8 @@ def test_foxglove_export_is_read_back_with_its_own_schemas(recording: Any, tmp_p
     schemas: dict[str, str] = {}
     with out.open("rb") as f:
         for schema, channel, message in make_reader(f).iter_messages(log_time_order=False):
-            assert schema is not None and schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+            assert schema is not None and schema.encoding == "protobuf"
+            assert channel.message_encoding == "protobuf"
             schemas[channel.topic] = schema.name
             got.setdefault(channel.topic, []).append(_protobuf_class(schema.name, schema.data).FromString(
                 message.data))
@@ -109,7 +110,8 @@ def test_rosbag_export_is_read_back_by_rosbags(recording: Any, tmp_path: Path, s
     assert types["/" + POINTS] == "sensor_msgs/msg/PointCloud2"
     assert types["/" + IMAGE] == "sensor_msgs/msg/CompressedImage"
     assert types["/" + SCAN] == "sensor_msgs/msg/LaserScan"
-    assert types["/sar/r1/sensor/odom"] == "nav_msgs/msg/Odometry" and types["/tf_static"] == "tf2_msgs/msg/TFMessage"
+    assert types["/sar/r1/sensor/odom"] == "nav_msgs/msg/Odometry"
+    assert types["/tf_static"] == "tf2_msgs/msg/TFMessage"
     for cloud, mine in zip(got["/" + POINTS], truth[POINTS], strict=True):
         assert cloud.width == len(mine.points) and cloud.point_step == 16
         np.testing.assert_array_equal(np.frombuffer(cloud.data.tobytes(), "<f4").reshape(-1, 4), mine.points)
@@ -118,8 +120,8 @@ def test_rosbag_export_is_read_back_by_rosbags(recording: Any, tmp_path: Path, s
     assert len(got["/sar/r1/sensor/odom"]) == counts["sar/r1/sensor/odom"]
 
 
-def test_export_refuses_to_overwrite_and_names_a_missing_recording(recording: Any, tmp_path: Path,
-                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_export_refuses_to_overwrite_and_names_a_missing_recording(
+        recording: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     source, _, _ = recording
     out = tmp_path / "x.rrd"
     out.write_text("keep")

@@ -10,9 +10,10 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Literal, TextIO
+from typing import Annotated, Literal, TextIO
 
-from pydantic import Field
+from pydantic import Field, field_validator
+from pydantic_settings import NoDecode
 
 from common.config import NodeSettings
 from common.datasets import DatasetError
@@ -21,14 +22,15 @@ from common.datasets.images import JpegCache
 from common.keys import InvalidKey
 from common.node import Node
 from common.playback.player import PlayOptions, ReplayError, Summary, replay
-from services.replay.sources import Names, is_mcap, open_recording
+from services.replay.sources import Names, is_mcap, open_recording, parse_map
 
 
 class ReplaySettings(NodeSettings):
     """Replay a recording into the sarbot key space."""
 
     source: str | None = Field(
-        default=None, description="KITTI object/raw folder, CARMEN log, MCAP recording or sim:SCENE.yaml")
+        default=None,
+        description="KITTI object/raw folder, CARMEN log, MCAP recording, ROS 2 bag or sim:SCENE.yaml")
     speed: float = Field(default=1.0, ge=0, description="1 real time, 2 twice as fast, 0 as fast as possible")
     loop: bool = Field(default=False, description="start over at the end (stamps keep increasing)")
     start: float = Field(default=0.0, ge=0, description="skip the first S seconds of the recording")
@@ -43,6 +45,14 @@ class ReplaySettings(NodeSettings):
     jpeg_quality: int = Field(default=90, ge=1, le=100, description="JPEG quality for PNG frames")
     progress: bool = Field(default=True, description="progress bar on stderr")
     hold: bool = Field(default=False, description="keep running (serving the calibration) after the end")
+    map: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="ROS 2 bag: TOPIC=KEY, play TOPIC on KEY (repeat, or comma-separated)")
+
+    @field_validator("map", mode="before")
+    @classmethod
+    def _split_map(cls, v: object) -> object:
+        return [p.strip() for p in v.split(",") if p.strip()] if isinstance(v, str) else v
 
 
 def run(settings: ReplaySettings, as_json: bool = False, out: TextIO | None = None) -> int:
@@ -55,7 +65,7 @@ def run(settings: ReplaySettings, as_json: bool = False, out: TextIO | None = No
     recorded_robot = is_mcap(Path(settings.source)) and "robot_id" not in settings.model_fields_set
     try:
         recording = open_recording(settings.source, settings.robot_id, names, settings.jpeg_quality,
-                                   JpegCache(settings.jpeg_quality))
+                                   JpegCache(settings.jpeg_quality), parse_map(settings.map))
         calib = load_calibration(settings.calib, settings.robot_id) if settings.calib else None
     except (DatasetError, CalibrationError, InvalidKey, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)

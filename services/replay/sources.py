@@ -7,6 +7,9 @@
 - a CARMEN log: FLASER scans and odometry;
 - an MCAP file made by ``sarbot record`` (or its rotated parts, or a folder of them): every
   channel, payloads byte for byte, at the recorded receive times;
+- a ROS 2 bag (rosbag2 folder, sqlite3 or MCAP storage, CDR): point clouds, images, scans,
+  odometry and ``/tf`` (:mod:`common.datasets.rosbag`), at the bag's times; the first topic of
+  each type feeds its default key (:func:`rosbag_keys`), ``--map TOPIC=KEY`` sets others;
 - ``sim:SCENE.yaml``: the synthetic site, rendered frame by frame as it is played.
 """
 
@@ -28,6 +31,7 @@ from common.datasets.carmen import is_carmen
 from common.datasets.images import JpegCache
 from common.datasets.kitti import KittiRawDrive, iter_object_frames, open_raw_drive
 from common.datasets.mcapio import iter_recording, mcap_files
+from common.datasets.rosbag import KIND_OF, KeysFor, is_rosbag, rosbag_recording
 from common.datasets.textlog import Bad
 from common.messages import KINDS, Calibration
 from common.playback.carmen import carmen_recording
@@ -128,14 +132,62 @@ def mcap_recording(source: Path) -> Recording:
     return Recording(str(source), lambda: [stream()], span=span)
 
 
+def rosbag_keys(robot: str, names: Names, mapping: dict[str, str] | None = None) -> KeysFor:
+    """``keys_for(topic, type)`` of a bag: ``mapping`` first (topic → key, its kind checked),
+    then the first topic of each type on its default key; a later topic of a taken key is
+    not played (it is listed in the notes)."""
+    mapping = dict(mapping or {})
+    defaults = {
+        "sensor_msgs/msg/PointCloud2": keys.lidar3d_points(robot, names.lidar3d),
+        "sensor_msgs/msg/Image": keys.camera_image(robot, names.camera),
+        "sensor_msgs/msg/CompressedImage": keys.camera_image(robot, names.camera),
+        "sensor_msgs/msg/LaserScan": keys.lidar2d_scan(robot, names.lidar2d),
+        "nav_msgs/msg/Odometry": keys.odom(robot),
+        "tf2_msgs/msg/TFMessage": keys.odom(robot),
+    }
+    for topic, key in mapping.items():
+        if keys.kind_for(key) is None:
+            raise DatasetError(f"--map {topic}={key}: {key} carries no sensor message")
+    taken: set[str] = set(mapping.values())
+
+    def keys_for(topic: str, msgtype: str) -> str | None:
+        key = mapping.get(topic)
+        if key is not None:
+            if keys.kind_for(key) != KIND_OF[msgtype].KIND:
+                raise DatasetError(f"--map {topic}={key}: {topic} is {msgtype}, {key} carries "
+                                   f"{keys.kind_for(key)}")
+            return key
+        key = defaults.get(msgtype)
+        if key is None or key in taken:
+            return None
+        taken.add(key)
+        return key
+
+    return keys_for
+
+
+def parse_map(entries: list[str]) -> dict[str, str]:
+    """``TOPIC=KEY`` entries of ``--map`` as a dict (a clear error for anything else)."""
+    out: dict[str, str] = {}
+    for entry in entries:
+        topic, sep, key = entry.partition("=")
+        if not sep or not topic.strip() or not key.strip():
+            raise DatasetError(f"--map {entry!r}: expected TOPIC=KEY, "
+                               "e.g. /camera/image_raw=sar/r1/sensor/camera/front/image")
+        out[topic.strip()] = key.strip()
+    return out
+
+
 def is_mcap(path: Path) -> bool:
+    if is_rosbag(path):
+        return False
     if path.is_dir():
         return any(path.glob("*.mcap"))
     return path.suffix.lower() == ".mcap"
 
 
 def open_recording(source: str, robot: str, names: Names | None = None, quality: int = 90,
-                   cache: JpegCache | None = None) -> Recording:
+                   cache: JpegCache | None = None, topic_map: dict[str, str] | None = None) -> Recording:
     """Open ``source`` (see the module doc); errors name what could not be recognised or read."""
     names = names or Names()
     cache = cache or JpegCache(quality)
@@ -144,6 +196,10 @@ def open_recording(source: str, robot: str, names: Names | None = None, quality:
 
         return sim_recording(source[4:], robot)
     path = Path(source)
+    if is_rosbag(path):
+        return rosbag_recording(path, robot, rosbag_keys(robot, names, topic_map), quality)
+    if topic_map:
+        raise DatasetError(f"{path}: --map applies to ROS 2 bags only")
     if is_mcap(path):
         return mcap_recording(path)
     if path.is_file():

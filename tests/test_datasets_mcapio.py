@@ -38,8 +38,8 @@ def _messages(n: int) -> list[tuple[str, bytes, int]]:
 def _write(path: Path, items: list[tuple[str, bytes, int]], **kw: object) -> McapWriter:
     with McapWriter(path, kind_schema, **kw) as w:  # type: ignore[arg-type]
         for key, payload, log in items:
-            kind, stamp = payload_info(payload)
-            w.write(key, kind, payload, log_time=log, publish_time=int(round(stamp * 1e9)))
+            kind, header = payload_info(payload)
+            w.write(key, kind, payload, log_time=log, publish_time=int(round(header.stamp * 1e9)))
     return w
 
 
@@ -118,6 +118,6 @@ def test_corrupt_and_missing_files(tmp_path: Path) -> None:
 def test_payload_info_refuses_what_a_consumer_could_not_decode() -> None:
     scan = LaserScan(header=Header(stamp=5.5), angle_min=-1.0, angle_increment=0.1, range_max=10.0,
                      ranges=np.ones(3, dtype=np.float32))
-    assert payload_info(encode(scan)) == (LaserScan, 5.5)
+    assert payload_info(encode(scan)) == (LaserScan, scan.header)
     with pytest.raises(DecodeError):
         payload_info(b"\x00garbage")

@@ -26,7 +26,7 @@ from mcap.writer import CompressionType, Writer
 from common.codec import MAGIC, decode
 from common.datasets import DatasetError
 from common.datasets.textlog import Bad
-from common.messages import Message, kind_schema
+from common.messages import Header, Message, kind_schema
 
 PROFILE = "sarbot"
 MESSAGE_ENCODING = "msgpack"
@@ -84,11 +84,11 @@ def wire_schema(kind: type[Message]) -> dict[str, Any]:
     }
 
 
-def payload_info(payload: bytes) -> tuple[type[Message], float]:
-    """(kind, header stamp) of an encoded sarbot message, validated by the codec (so only
-    messages a consumer can decode get recorded); :class:`DecodeError` if it is not one."""
+def payload_info(payload: bytes) -> tuple[type[Message], Header]:
+    """(kind, header) of an encoded sarbot message, validated by the codec (so only messages
+    a consumer can decode get recorded); :class:`DecodeError` if it is not one."""
     msg = decode(payload)
-    return type(msg), msg.header.stamp
+    return type(msg), msg.header
 
 
 def to_ns(seconds: float) -> int:

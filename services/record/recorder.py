@@ -27,9 +27,25 @@ MAX_BACKLOG_BYTES = 1024 * 1024 * 1024
 
 @dataclass
 class KeyCount:
+    """What one key wrote; ``lost`` counts the header sequence numbers that never arrived
+    (gaps between consecutive ``seq``), ``restarts`` the times ``seq`` went back (a publisher
+    started again, or a replay looped)."""
+
     kind: str
     messages: int = 0
     bytes: int = 0
+    lost: int = 0
+    restarts: int = 0
+    last_seq: int | None = None
+
+    def saw(self, seq: int) -> None:
+        last = self.last_seq
+        if last is not None:
+            if seq > last + 1:
+                self.lost += seq - last - 1
+            elif seq <= last:
+                self.restarts += 1
+        self.last_seq = seq
 
 
 @dataclass
@@ -43,6 +59,10 @@ class RecorderStats:
     @property
     def messages(self) -> int:
         return sum(k.messages for k in self.keys.values())
+
+    @property
+    def lost(self) -> int:
+        return sum(k.lost for k in self.keys.values())
 
 
 class Recorder:
@@ -88,22 +108,25 @@ class Recorder:
 
     def _write(self, key: str, payload: bytes, received: int) -> None:
         try:
-            kind, stamp = payload_info(payload)
+            kind, header = payload_info(payload)
         except DecodeError as exc:
             self.stats.not_sarbot += 1
             self.stats.last_error = f"{key}: {exc.reason}"
             return
-        self._store(key, kind, payload, received, stamp)
+        self._store(key, kind, payload, received, header.stamp, header.seq)
         if self._calibration and kind is not Calibration:
             self._ask_calibration(key)
 
-    def _store(self, key: str, kind: type[Message], payload: bytes, received: int, stamp: float) -> None:
+    def _store(self, key: str, kind: type[Message], payload: bytes, received: int, stamp: float,
+               seq: int) -> None:
         self.writer.write(key, kind, payload, log_time=received, publish_time=to_ns(stamp))
         count = self.stats.keys.get(key)
         if count is None:
             count = self.stats.keys[key] = KeyCount(kind.KIND)
         count.messages += 1
         count.bytes += len(payload)
+        if kind is not Calibration:  # answers to a query, not a sequence
+            count.saw(seq)
 
     def _ask_calibration(self, key: str) -> None:
         try:

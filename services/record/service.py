@@ -58,14 +58,19 @@ def run(settings: RecordSettings, as_json: bool = False, out: TextIO | None = No
                 break
         stats = recorder.stop()
         node.log.info("recorded", messages=stats.messages, files=len(writer.files), dropped=stats.dropped,
-                      not_sarbot=stats.not_sarbot)
+                      lost=stats.lost, not_sarbot=stats.not_sarbot)
     info = recording_info(writer.files)
+    lost = {k: {"lost": c.lost, "restarts": c.restarts} for k, c in sorted(stats.keys.items())
+            if c.lost or c.restarts}
     if as_json:
         print(json.dumps({"files": [str(f) for f in writer.files], "messages": stats.messages,
-                          "dropped": stats.dropped, "not_sarbot": stats.not_sarbot,
-                          "calibrations": stats.calibrations, "duration_s": info.duration()}), file=out)
+                          "dropped": stats.dropped, "lost": stats.lost, "lost_by_key": lost,
+                          "not_sarbot": stats.not_sarbot, "calibrations": stats.calibrations,
+                          "duration_s": info.duration()}), file=out)
     else:
         print(info_table(info), file=out)
+        for key, n in lost.items():
+            print(f"lost {n['lost']} on {key} (gaps in the header seq; {n['restarts']} restarts)", file=out)
         if stats.dropped or stats.not_sarbot:
             print(f"dropped {stats.dropped} (backlog full), ignored {stats.not_sarbot} non-sarbot samples"
                   f" (last: {stats.last_error})", file=out)

@@ -19,6 +19,7 @@ RUN pip install --require-hashes -r requirements.lock
 
 COPY common ./common
 COPY services ./services
+COPY evaluation ./evaluation
 RUN pip install --no-deps . \
  && useradd --system --uid 10001 --home-dir /var/lib/sarbot --shell /usr/sbin/nologin sarbot \
  && mkdir -p /var/lib/sarbot \

@@ -16,7 +16,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-import pytest
 
 from common import keys
 from common.config import NodeSettings
@@ -43,8 +42,8 @@ def streams() -> dict[str, tuple[float, Any]]:
         return Header(stamp=time.time(), frame_id=frame, seq=seq, robot_id=ROBOT)
 
     return {
-        keys.camera_image(ROBOT): (10.0, lambda s: CompressedImage(header=h(s, "camera"), width=640, height=480,
-                                                                   data=jpeg)),
+        keys.camera_image(ROBOT): (10.0, lambda s: CompressedImage(header=h(s, "camera"), width=640,
+                                                                   height=480, data=jpeg)),
         keys.lidar3d_points(ROBOT): (10.0, lambda s: PointCloud(header=h(s, "lidar3d"), points=cloud)),
         keys.lidar2d_scan(ROBOT): (40.0, lambda s: LaserScan(header=h(s, "lidar2d"), angle_min=-2.35,
                                                              angle_increment=0.00436, range_max=30.0,

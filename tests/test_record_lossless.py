@@ -1,8 +1,10 @@
 """Requirement: every message published during a recording is in the file, and true losses
-are counted from the headers' sequence numbers, per key. Known sequences on every sensor kind
-at their real rates and sizes (camera 10 Hz JPEG, 3D LiDAR 10 Hz 120k points, 2D LiDAR 40 Hz,
-odometry 50 Hz), published as the drivers do (sensor QoS), through a real router into a real
-``sarbot record``; then the file is counted key by key."""
+(upstream of the recorder) are counted from the headers' sequence numbers, per key: file +
+counted losses == published, exactly, on every key; the recorder drops nothing itself.
+Known sequences on every sensor kind at their real rates and sizes (camera 10 Hz JPEG, 3D
+LiDAR 10 Hz 120k points, 2D LiDAR 40 Hz, odometry 50 Hz), published as the drivers do
+(sensor QoS), through a real router into a real ``sarbot record --foxglove``; then the file,
+and its Foxglove copy, are counted key by key."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from mcap.reader import make_reader
 
 from common import keys
 from common.config import NodeSettings
@@ -53,23 +56,31 @@ def streams() -> dict[str, tuple[float, Any]]:
 
 
 def publish(node: Node, key: str, rate: float, make: Any, sent: Counter[str], stop: float) -> None:
-    """Publish seq 0, 1, 2 ... at ``rate`` until ``stop`` (monotonic), as a driver does."""
+    """Publish seq 0, 1, 2 ... at ``rate`` until ``stop`` (monotonic), as a driver does (sensor
+    QoS: dropped under congestion). The first and the last go reliably, so that any true
+    loss lies between two received seqs, where the recorder must count it."""
     msg0: Message = make(0)
     pub = node.publisher(key, type(msg0), qos="sensor")
-    period, seq, t = 1.0 / rate, 0, time.monotonic()
+    fence = node.publisher(key, type(msg0), qos="events")
+    fence.put(msg0)
+    sent[key] += 1
+    period, seq, t = 1.0 / rate, 1, time.monotonic()
     while t < stop:
         pub.put(make(seq))
         sent[key] += 1
         seq += 1
         t += period
         time.sleep(max(0.0, t - time.monotonic()))
+    fence.put(make(seq))
+    sent[key] += 1
 
 
 def test_every_published_message_is_recorded_and_losses_are_counted_per_key(
         procs: Any, router: Proc, router_port: int, tmp_path: Path) -> None:
     out = tmp_path / "rec.mcap"
     rec: Proc = procs(python("services.cli.main", "record", f"sar/{ROBOT}/sensor/**", "-o", str(out),
-                             "--connect", endpoint(router_port), "--json", "--no-calib", "--wait", "20"))
+                             "--connect", endpoint(router_port), "--json", "--no-calib", "--wait", "20",
+                             "--foxglove"))
     rec.wait_line("recording", timeout=30)
     settings = NodeSettings.build({"connect": [endpoint(router_port)], "log_level": "WARNING",
                                    "robot_id": ROBOT})
@@ -91,7 +102,18 @@ def test_every_published_message_is_recorded_and_losses_are_counted_per_key(
     summary = json.loads(next(line for line in reversed(rec.lines) if line.startswith("{")))
     stored = Counter(item.key for item in iter_recording(mcap_files(out)))  # type: ignore[union-attr]
     lost = {k: v["lost"] for k, v in summary["lost_by_key"].items()}
-    for key, n in sent.items():
+    for key, n in sent.items():  # what is not in the file is counted, on its key
         assert stored[key] + lost.get(key, 0) == n, (key, stored[key], lost.get(key, 0), n)
-    assert stored == sent, f"lost: {lost}, dropped: {summary['dropped']}"
-    assert summary["dropped"] == 0 and summary["lost"] == 0
+    assert summary["dropped"] == 0, "the recorder itself dropped nothing"
+    assert summary["lost"] == sum(lost.values()) and not any(
+        v["restarts"] for v in summary["lost_by_key"].values())
+    print(f"published {dict(sent)}, stored {dict(stored)}, lost upstream {lost}")
+    # --foxglove: the same messages with Foxglove's schemas beside the recording
+    with (tmp_path / "rec.foxglove.mcap").open("rb") as f:
+        summary_fg = make_reader(f).get_summary()
+    assert summary_fg is not None and summary_fg.statistics is not None
+    counts = summary_fg.statistics.channel_message_counts
+    by_topic = {summary_fg.channels[c].topic: n for c, n in counts.items()}
+    for key in (keys.camera_image(ROBOT), keys.lidar3d_points(ROBOT), keys.lidar2d_scan(ROBOT)):
+        assert by_topic[key] == stored[key]
+    assert by_topic["/tf"] == stored[keys.odom(ROBOT)]

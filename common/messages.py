@@ -495,6 +495,21 @@ class IngestAck(Message):
     duplicate: bool = False
 
 
+class StoreChanged(Message):
+    """What the center answers changed: sent after each commit of its store (the store's
+    ``generation`` counts commits) and when a robot's path grew, so a screen re-reads at once
+    instead of polling."""
+
+    generation: int = Field(ge=0)
+    reports: int = Field(default=0, ge=0, description="new reports stored by this commit")
+    kinds: list[ReportKind] = Field(default_factory=list, description="their report kinds")
+    robots: list[str] = Field(default_factory=list, description="robots they came from, or "
+                              "whose online state changed")
+    incidents: list[str] = Field(default_factory=list, description="robot_online / robot_offline")
+    moved: list[str] = Field(default_factory=list, description="robots whose path grew "
+                             "(sar/center/tracks)")
+
+
 # --- runtime -------------------------------------------------------------------------
 
 

@@ -20,7 +20,7 @@ from services.sim.render import Simulator
 from services.sim.scene import load_scene
 from services.sim.truth import GroundTruth
 
-SCENE = "deploy/scenes/default.yaml"
+SCENE = "default.yaml"  # shipped in the sim package (services/sim/scenes)
 #: Frames looked at for each person's evidence picture (every n-th one).
 FRAME_STRIDE = 24
 

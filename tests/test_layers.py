@@ -127,11 +127,11 @@ def test_perception_imports_no_other_service_and_no_sim(pkg: str) -> None:
 #: ``common/`` from the bottom up (docs/architecture.md): a module imports only from the
 #: groups before its own (and from inside its own package).
 COMMON_ORDER: list[set[str]] = [
-    {"messages", "geometry", "log", "net", "sqlite", "allocator", "data"},
+    {"messages", "geometry", "log", "net", "sqlite", "allocator", "data", "progress"},
     {"codec", "keys"},
     {"config", "datasets"},
     {"node"},
-    {"playback"},
+    {"playback", "connect"},
 ]
 
 

@@ -42,7 +42,8 @@ from services.launcher.supervisor import Supervisor
 FOUND_WITHIN_M = 1.5
 #: The demo fails when fewer of the confirmed victims than this are true.
 MIN_PRECISION = 0.9
-DEFAULT_SCENE = "deploy/scenes/default.yaml"
+#: A bare name is looked up among the scenes shipped in the sim package, so it works from any folder.
+DEFAULT_SCENE = "default.yaml"
 
 
 

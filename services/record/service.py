@@ -14,14 +14,13 @@ from pydantic_settings import NoDecode
 
 from common.config import NodeSettings
 from common.datasets.mcapio import McapWriter, recording_info
-from common.messages import kind_schema
 from common.node import Node
 from services.record.info import info_table
 from services.record.recorder import Recorder
 
 
 class RecordSettings(NodeSettings):
-    """Record key expressions into MCAP (msgpack messages, JSON Schema per kind)."""
+    """Record key expressions into MCAP (msgpack messages, each described by its wire JSON Schema)."""
 
     keys: Annotated[list[str], NoDecode] = Field(default_factory=list, description="key expressions")
     output: Path = Field(default=Path("recording.mcap"), description="MCAP file to write")
@@ -45,7 +44,7 @@ def run(settings: RecordSettings, as_json: bool = False, out: TextIO | None = No
         print("error: give at least one key expression to record", file=sys.stderr)
         return 2
     split = int(settings.split_size_mb * 1e6) if settings.split_size_mb else None
-    writer = McapWriter(settings.output, kind_schema, split_bytes=split,
+    writer = McapWriter(settings.output, split_bytes=split,
                         split_seconds=settings.split_duration, compression=settings.compression,
                         metadata={"keyexprs": ",".join(settings.keys), "robot_id": settings.robot_id})
     with Node("record", settings) as node:
@@ -59,14 +58,19 @@ def run(settings: RecordSettings, as_json: bool = False, out: TextIO | None = No
                 break
         stats = recorder.stop()
         node.log.info("recorded", messages=stats.messages, files=len(writer.files), dropped=stats.dropped,
-                      not_sarbot=stats.not_sarbot)
+                      lost=stats.lost, not_sarbot=stats.not_sarbot)
     info = recording_info(writer.files)
+    lost = {k: {"lost": c.lost, "restarts": c.restarts} for k, c in sorted(stats.keys.items())
+            if c.lost or c.restarts}
     if as_json:
         print(json.dumps({"files": [str(f) for f in writer.files], "messages": stats.messages,
-                          "dropped": stats.dropped, "not_sarbot": stats.not_sarbot,
-                          "calibrations": stats.calibrations, "duration_s": info.duration()}), file=out)
+                          "dropped": stats.dropped, "lost": stats.lost, "lost_by_key": lost,
+                          "not_sarbot": stats.not_sarbot, "calibrations": stats.calibrations,
+                          "duration_s": info.duration()}), file=out)
     else:
         print(info_table(info), file=out)
+        for key, n in lost.items():
+            print(f"lost {n['lost']} on {key} (gaps in the header seq; {n['restarts']} restarts)", file=out)
         if stats.dropped or stats.not_sarbot:
             print(f"dropped {stats.dropped} (backlog full), ignored {stats.not_sarbot} non-sarbot samples"
                   f" (last: {stats.last_error})", file=out)

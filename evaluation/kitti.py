@@ -1,8 +1,11 @@
 """Which KITTI labels count, shared by the LiDAR, vision and fusion evaluations.
 
-**3D** (``sarbot eval lidar`` and ``fusion``): a labelled Car, Pedestrian or Cyclist counts
-when its box centre is within ``max_range`` (bird's eye), projects into the image in front
-of the camera, and its 3D box holds at least ``min_points`` LiDAR points.
+**3D** (``sarbot eval lidar`` and ``fusion``): a labelled Car, Pedestrian, Cyclist or
+Person_sitting (the last counted only in the ``persons`` group) counts when its box centre
+is within ``max_range`` (bird's eye), projects into the image in front of the camera, and
+its 3D box holds at least ``min_points`` LiDAR points. Every other labelled object (too
+far, too few points, a Van, Misc…) is kept as a :class:`Labelled` object, so a prediction on
+it is told apart from a false one; DontCare regions are kept as image boxes.
 
 **2D** (``sarbot eval vision``): per evaluated class, the boxes of the label types counted
 for it that are at least ``min_height`` pixels tall with occlusion ≤ ``max_occlusion``;
@@ -28,6 +31,22 @@ GT_TYPES = {"Pedestrian": ("Pedestrian", "Cyclist"), "Car": ("Car",)}
 IGNORED_TYPES = ("Van", "Truck", "Tram", "Person_sitting", "Misc", "DontCare")
 
 
+#: 3D label type counted only in the persons group (a rescuer's person, not a KITTI class).
+SITTING = "Person_sitting"
+
+
+@dataclass(frozen=True)
+class Labelled:
+    """Any labelled 3D object of a frame, counted or not."""
+
+    type: str
+    centre: np.ndarray  # box centre, velodyne frame
+
+    @property
+    def xy(self) -> np.ndarray:
+        return self.centre[:2]
+
+
 @dataclass(frozen=True)
 class Target:
     """A labelled object that counts (module docstring)."""
@@ -36,6 +55,7 @@ class Target:
     cls: str
     centre: np.ndarray  # box centre, velodyne frame
     n_points: int
+    label: KittiLabel
 
     @property
     def xy(self) -> np.ndarray:
@@ -56,6 +76,29 @@ def points_in_box(label: KittiLabel, cam_points: np.ndarray) -> np.ndarray:
     )
 
 
+def in_view(calib: Calibration, xyz: np.ndarray, max_range: float) -> bool:
+    """Whether a point (velodyne frame) is within ``max_range`` (bird's eye) and projects
+    into the image in front of the camera: where the evaluations count objects."""
+    if math.hypot(xyz[0], xyz[1]) > max_range:
+        return False
+    uv, depth = project(calib.P, calib.T_cam_lidar3d, np.asarray(xyz, dtype=np.float64)[None, :3])
+    return bool(depth[0] > 0 and 0 <= uv[0, 0] < calib.image_width
+                and 0 <= uv[0, 1] < calib.image_height)
+
+
+def labelled(frame: KittiObjectFrame, calib: Calibration) -> list[Labelled]:
+    """Every 3D-labelled object of the frame (DontCare has no 3D box)."""
+    t_velo_cam = np.linalg.inv(calib.T_cam_lidar3d)
+    return [Labelled(lab.type, (t_velo_cam @ np.append(lab.center_cam(), 1.0))[:3])
+            for lab in frame.labels() if lab.type != "DontCare"]
+
+
+def dontcare_boxes(frame: KittiObjectFrame) -> np.ndarray:
+    """The frame's DontCare regions, K×4 xyxy image boxes."""
+    return np.array([lab.bbox for lab in frame.labels() if lab.type == "DontCare"],
+                    dtype=np.float64).reshape(-1, 4)
+
+
 def targets(frame: KittiObjectFrame, points: np.ndarray, calib: Calibration, *,
             max_range: float, min_points: int) -> list[Target]:
     """The frame's labelled objects that count, given its LiDAR ``points`` (N×≥3)."""
@@ -64,19 +107,15 @@ def targets(frame: KittiObjectFrame, points: np.ndarray, calib: Calibration, *,
     cam_points = transform(t_cam_velo, points[:, :3])
     out = []
     for label in frame.labels():
-        cls = eval_class(label.type)
+        cls = SITTING if label.type == SITTING else eval_class(label.type)
         if cls is None:
             continue
         centre = (t_velo_cam @ np.append(label.center_cam(), 1.0))[:3]
-        if math.hypot(centre[0], centre[1]) > max_range:
-            continue
-        uv, depth = project(calib.P, t_cam_velo, centre[None, :])
-        if not (depth[0] > 0 and 0 <= uv[0, 0] < calib.image_width
-                and 0 <= uv[0, 1] < calib.image_height):
+        if not in_view(calib, centre, max_range):
             continue
         n_points = int(points_in_box(label, cam_points).sum())
         if n_points >= min_points:
-            out.append(Target(frame.name, cls, centre, n_points))
+            out.append(Target(frame.name, cls, centre, n_points, label))
     return out
 
 

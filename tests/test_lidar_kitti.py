@@ -29,14 +29,36 @@ def test_eval_json_has_exactly_the_promised_shape_and_meets_the_target(
 ) -> None:
     assert main([str(data / "kitti" / "object"), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
-    assert set(out) == {"classes", "overall"}
-    assert set(out["classes"]) == set(CLASSES)
+    assert set(out) == {"classes", "overall", "frames", "ground_agree"}
+    assert set(out["classes"]) == {*CLASSES, "persons"}
     for figures in [*out["classes"].values(), out["overall"]]:
-        assert set(figures) == {"n", "recall", "median_error_m"}
+        assert set(figures) == {"n", "hits", "accuracy", "precision", "fp", "median_error_m",
+                                "hits_by_source", "clustered"}
     assert out["classes"]["Car"]["n"] == 8 and out["classes"]["Pedestrian"]["n"] == 1
-    assert out["overall"]["n"] == 9
-    assert out["overall"]["recall"] >= 0.9
+    assert out["overall"]["n"] == 9 and out["ground_agree"] == [8, 8]
+    assert out["overall"]["clustered"] >= 0.9 and out["overall"]["accuracy"] >= 0.9
     assert out["overall"]["median_error_m"] < 0.5
+    assert out["classes"]["persons"]["fp"] > 0  # size alone takes many things for people
+
+
+def test_eval_of_two_folders_reports_each_and_pooled_and_explains_misses(
+    data: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    one, two = data / "kitti" / "object", data / "kitti" / "more"
+    if not two.is_dir():
+        pytest.skip("kitti/more is absent")
+    assert main([str(one), str(two), "--json", "--explain"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    folders = out["folders"]
+    assert set(folders) == {str(one), str(two)}
+    for group in (*CLASSES, "persons"):
+        assert out["classes"][group]["n"] == sum(f["classes"][group]["n"] for f in folders.values())
+        assert out["classes"][group]["fp"] == sum(f["classes"][group]["fp"] for f in folders.values())
+    persons = out["classes"]["persons"]
+    assert len(persons["missed"]) == persons["n"] - persons["hits"]
+    assert len(persons["false"]) == persons["fp"]
+    # every miss says what became of the object's points
+    assert all("points:" in line for line in persons["missed"])
 
 
 def test_eval_table_reports_the_ground_check(

@@ -39,6 +39,14 @@ from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, t
 from services.lidar.structure import column_means, fit_walls, hanging_points, near_walls, tall_points
 
 
+#: What became of an input point (:attr:`LidarResult.fate`, with ``process(..., trace=True)``):
+#: the step that removed it, or ``clustered`` (it reached DBSCAN's clusters; the box
+#: filters may still drop its cluster).
+FATES = ("outside the region", "subsampled", "dust filter", "no ground", "ground",
+         "above obstacle_max_height", "ceiling", "wall removal", "DBSCAN noise", "clustered")
+_FATE = {name: code for code, name in enumerate(FATES)}
+
+
 @dataclass
 class LidarResult:
     """What one scan yields; ``note`` says why something is missing (no points, no ground)."""
@@ -55,6 +63,7 @@ class LidarResult:
     n_used: int  # of those, kept (fewer than n_roi when the max_points cap subsampled)
     note: str = ""
     stage_ms: dict[str, float] = field(default_factory=dict)
+    fate: np.ndarray | None = None  # per input point, an index into FATES (trace=True only)
 
 
 class _Timer:
@@ -76,8 +85,12 @@ def _empty(spec: GridSpec, n_input: int, n_roi: int, n_used: int, note: str,
     return LidarResult([], None, ceiling, [], False, grid, spec, n_input, n_roi, n_used, note, ms)
 
 
-def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResult:
+def process(points: np.ndarray, params: LidarParams | None = None, *,
+            trace: bool = False) -> LidarResult:
     """Run the stage on an N×3 or N×4 float array (sensor frame); never raises on content.
+
+    ``trace`` records in :attr:`LidarResult.fate` which step removed each input point, so
+    an evaluation can say why an object was lost (costs a few array passes; off in service).
 
     Shape errors (not N×3/N×4, not numeric) raise ValueError; empty clouds, NaN/inf points,
     too few points and clouds without a ground give an empty result with hazards unknown
@@ -96,11 +109,13 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
             keep = keep[picked]
         # np.take and np.compress: several times faster than fancy and mask indexing of rows
         raw = np.take(xyz, keep, axis=0).astype(np.float64)
-        raw = np.compress(~_airborne(raw, np.asarray(points), keep, p), raw, axis=0)
+        airborne = _airborne(raw, np.asarray(points), keep, p)
+        raw = np.compress(~airborne, raw, axis=0)
         vox = voxel_downsample(raw, p.voxel_size)
+    fate = _prep_fates(n_input, xyz, keep, airborne, p) if trace else None
     if len(raw) < 3:
-        return _empty(spec, n_input, n_roi, len(raw), "fewer than 3 finite points in the region",
-                      timer.ms)
+        return _traced(_empty(spec, n_input, n_roi, len(raw),
+                              "fewer than 3 finite points in the region", timer.ms), fate)
     pts = vox.points
     with timer.stage("normals"):
         steepness = 90.0 - slope_deg(point_normals(pts, p.normal_cell))
@@ -117,18 +132,27 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
             min_inliers=p.plane_min_inliers, min_extent=p.ceiling_min_extent, seed=p.seed,
         )
     if ground is None:
-        return _empty(spec, n_input, n_roi, len(raw),
-                      "no ground plane: objects and hazards unknown", timer.ms, ceiling)
+        return _traced(_empty(spec, n_input, n_roi, len(raw),
+                              "no ground plane: objects and hazards unknown", timer.ms, ceiling),
+                       fate, keep[~airborne], np.full(len(pts), _FATE["no ground"]), vox.inverse)
     heights = ground.height(pts)
     ground_like = (heights < p.obstacle_min_height) | ((heights < p.ground_max_rise) & level)
     ground_like &= heights >= -p.hole_depth  # returns from inside a hole are not floor
     with timer.stage("cluster"):
         obstacle = ~ground_like & (heights < p.obstacle_max_height)
         ceiling_heights = None if ceiling is None else ceiling.height(pts)
+        vox_fate = None
+        if trace:
+            vox_fate = np.where(ground_like, _FATE["ground"], _FATE["above obstacle_max_height"])
         if ceiling_heights is not None:
             obstacle &= ceiling_heights < -p.plane_threshold
+        if vox_fate is not None:
+            vox_fate[~ground_like & ~obstacle & (heights < p.obstacle_max_height)] = _FATE["ceiling"]
         if p.wall_removal:
-            obstacle &= ~_walls(pts, heights, obstacle, ceiling_heights, p)
+            wall = _walls(pts, heights, obstacle, ceiling_heights, p)
+            if vox_fate is not None:
+                vox_fate[obstacle & wall] = _FATE["wall removal"]
+            obstacle &= ~wall
         idx = np.flatnonzero(obstacle)
         obstacle_pts = np.take(pts, idx, axis=0)
         obstacle_weights = vox.counts[idx].astype(np.float64)
@@ -148,8 +172,31 @@ def process(points: np.ndarray, params: LidarParams | None = None) -> LidarResul
         grid = traversability(pts, classes, spec, p.safety_radius)
     with timer.stage("hazards"):
         found = hz.detect(pts, heights, labels, classes, ground, ceiling, p)
-    return LidarResult(clusters, ground, ceiling, found, True, grid, spec, n_input, n_roi,
-                       len(raw), "", timer.ms)
+    result = LidarResult(clusters, ground, ceiling, found, True, grid, spec, n_input, n_roi,
+                         len(raw), "", timer.ms)
+    if vox_fate is not None:
+        vox_fate[obstacle] = np.where(labels[obstacle] >= 0, _FATE["clustered"], _FATE["DBSCAN noise"])
+        return _traced(result, fate, keep[~airborne], vox_fate, vox.inverse)
+    return result
+
+
+def _prep_fates(n_input: int, xyz: np.ndarray, keep: np.ndarray, airborne: np.ndarray,
+                p: LidarParams) -> np.ndarray:
+    """Per input point: outside the region, subsampled away, or a dust return; the points
+    that went on are marked later (``_traced``)."""
+    fate = np.full(n_input, _FATE["outside the region"], dtype=np.int8)
+    fate[crop(xyz, p.roi_x, p.roi_y, p.roi_z, p.safety_radius)] = _FATE["subsampled"]
+    fate[keep[airborne]] = _FATE["dust filter"]
+    return fate
+
+
+def _traced(result: LidarResult, fate: np.ndarray | None, kept: np.ndarray | None = None,
+            vox_fate: np.ndarray | None = None, inverse: np.ndarray | None = None) -> LidarResult:
+    """``result`` with its per-point fates: the voxels' fates given to their points."""
+    if fate is not None and kept is not None and vox_fate is not None and inverse is not None:
+        fate[kept] = vox_fate[inverse]
+    result.fate = fate
+    return result
 
 
 def _airborne(raw: np.ndarray, points: np.ndarray, keep: np.ndarray, p: LidarParams) -> np.ndarray:

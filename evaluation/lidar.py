@@ -45,11 +45,11 @@ from evaluation.score3d import (
     FrameTruth,
     Prediction,
     folders_json,
-    short,
     nearest_labelled,
     new_scores,
     overall,
     score_frame,
+    short,
 )
 from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all

@@ -38,7 +38,6 @@ from services.lidar.params import LidarParams
 from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, traversability
 from services.lidar.structure import column_means, fit_walls, hanging_points, near_walls, tall_points
 
-
 #: What became of an input point (:attr:`LidarResult.fate`, with ``process(..., trace=True)``):
 #: the step that removed it, or ``clustered`` (it reached DBSCAN's clusters; the box
 #: filters may still drop its cluster).

@@ -32,11 +32,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from common.allocator import keep_freed_memory  # noqa: E402
 from common.data import data_root  # noqa: E402
 from common.datasets.kitti import KittiObjectFrame, iter_object_frames  # noqa: E402
-from evaluation.lidar import Report, score_frame  # noqa: E402
+from evaluation.lidar import Report, add_clustered, frame_truth  # noqa: E402
+from evaluation.score3d import Criteria  # noqa: E402
 from services.lidar.params import LidarParams  # noqa: E402
 from services.lidar.pipeline import process  # noqa: E402
 
-MAX_RANGE, MIN_POINTS, RADIUS = 30.0, 20, 1.0
+CRITERIA = Criteria()  # sarbot eval lidar's
 
 
 def _baseline_centres(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -84,20 +85,20 @@ def run(root: Path, runs: int) -> dict[str, object]:
             for k, v in result.stage_ms.items():
                 stages.setdefault(k, []).append(v)
     faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0) / len(wall)
-    ours = Report(radius=RADIUS)
-    for frame, cloud in zip(frames, clouds, strict=True):
-        centres = np.array([c.center[:2] for c in process(cloud, params).clusters]).reshape(-1, 2)
-        score_frame(frame, cloud, centres, ours, max_range=MAX_RANGE, min_points=MIN_POINTS)
+    truths = [frame_truth(frame, cloud, CRITERIA) for frame, cloud in zip(frames, clouds, strict=True)]
+    ours = Report(CRITERIA)
+    for truth, cloud in zip(truths, clouds, strict=True):
+        add_clustered(ours, truth,
+                      np.array([c.center[:2] for c in process(cloud, params).clusters]).reshape(-1, 2))
     base_wall: list[float] = []
-    base_centroid, base_box = Report(radius=RADIUS), Report(radius=RADIUS)
-    for frame, cloud in zip(frames, clouds, strict=True):
+    base_centroid, base_box = Report(CRITERIA), Report(CRITERIA)
+    for truth, cloud in zip(truths, clouds, strict=True):
         xyz = cloud[:, :3].astype(np.float64)
         t0 = time.perf_counter()
         centroid, box = _baseline_centres(xyz)
         base_wall.append((time.perf_counter() - t0) * 1e3)
-        score_frame(frame, cloud, centroid, base_centroid, max_range=MAX_RANGE,
-                    min_points=MIN_POINTS)
-        score_frame(frame, cloud, box, base_box, max_range=MAX_RANGE, min_points=MIN_POINTS)
+        add_clustered(base_centroid, truth, centroid)
+        add_clustered(base_box, truth, box)
     biggest = max(clouds, key=len)
     overall = ours.summary()
     return {
@@ -105,10 +106,9 @@ def run(root: Path, runs: int) -> dict[str, object]:
         "p90_ms": round(float(np.percentile(wall, 90)), 2),
         "cpu_p50_ms": round(float(np.median(cpu)), 2),
         "baseline_p50_ms": round(float(np.median(base_wall)), 1),
-        "recall": overall["recall"],
-        "median_error_m": overall["median_error_m"],
-        "baseline_recall": base_centroid.summary()["recall"],
-        "baseline_recall_box_centre": base_box.summary()["recall"],
+        "recall": overall["clustered"],
+        "baseline_recall": base_centroid.summary()["clustered"],
+        "baseline_recall_box_centre": base_box.summary()["clustered"],
         "n_objects": overall["n"],
         "peak_mem_mb": round(_peak_mb(process, biggest, params), 1),
         "baseline_peak_mem_mb": round(

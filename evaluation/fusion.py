@@ -26,20 +26,15 @@ import argparse
 import json
 import sys
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from common.datasets import DatasetError
-from common.datasets.kitti import (
-    EVAL_CLASSES,
-    KittiObjectFrame,
-    iter_object_frames,
-    plane_in_velo,
-)
+from common.datasets.kitti import KittiObjectFrame, iter_object_frames, plane_in_velo
 from common.geometry import iou_matrix
 from common.messages import (
     DEFAULT_ROBOT_ID,
@@ -51,32 +46,34 @@ from common.messages import (
     Header,
     Plane,
 )
-from evaluation.kitti import Target, targets
+from evaluation.kitti import Target
+from evaluation.lidar import frame_truth, why_lost
+from evaluation.score3d import (
+    HEADER,
+    SHAPE_TO_KITTI,
+    ClassScore,
+    Criteria,
+    FrameTruth,
+    Prediction,
+    folders_json,
+    new_scores,
+    overall,
+    pooled,
+    render,
+    score_frame,
+    short,
+    what_was,
+)
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
+from services.lidar.pipeline import LidarResult
 
-CLASSES = EVAL_CLASSES
 MODALITIES = ("camera", "lidar", "camera+lidar")
 COCO_TO_KITTI = {"person": "Pedestrian", "car": "Car", "truck": "Car", "bus": "Car",
                  "bicycle": "Cyclist", "motorbike": "Cyclist", "motorcycle": "Cyclist"}
-SHAPE_TO_KITTI = {"person": "Pedestrian", "person_lying": "Pedestrian", "vehicle": "Car",
-                  "cyclist": "Cyclist"}
 RIDDEN = ("bicycle", "motorbike", "motorcycle")
-
-
-@dataclass(frozen=True)
-class Criteria:
-    max_range: float = 30.0
-    min_points: int = 20
-    hit_distance: float = 1.0
-    error_gate: float = 3.0
-
-
-@dataclass(frozen=True)
-class Prediction:
-    cls: str
-    xy: np.ndarray
-    source: str  # which sensors: "camera", "lidar3d", "camera+lidar3d"
+#: A camera box on a labelled object's box at this IoU saw it (KITTI's 2D criterion).
+SEEN_IOU = 0.5
 
 
 def kitti_class(obj: FusedObject, ridden: np.ndarray) -> str | None:
@@ -97,51 +94,11 @@ def predictions(objects: Sequence[FusedObject], detections: Sequence[Detection])
         cls = kitti_class(o, ridden)
         if cls is not None:
             src = "+".join(s for s in o.sources if s != "lidar2d")
-            out.append(Prediction(cls, np.array(o.position_base[:2]), src))
+            l, w, h = o.box_size
+            what = f"'{o.label}' ({o.confidence:.2f})" + (
+                f", box {l:.1f}×{w:.1f}×{h:.1f} m" if "lidar3d" in o.sources else "")
+            out.append(Prediction(cls, np.array(o.position_base), src, what))
     return out
-
-
-@dataclass
-class ClassScore:
-    n: int = 0
-    hits: int = 0
-    errors: list[float] = field(default_factory=list)
-    by_source: dict[str, int] = field(default_factory=dict)
-    missed: list[str] = field(default_factory=list)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "n": self.n, "hits": self.hits,
-            "accuracy": round(self.hits / self.n, 4) if self.n else None,
-            "median_error_m": round(float(np.median(self.errors)), 3) if self.errors else None,
-            "hits_by_source": dict(sorted(self.by_source.items())),
-        }
-
-
-def score(found: Sequence[Target], preds: Sequence[Prediction], scores: dict[str, ClassScore],
-          criteria: Criteria) -> None:
-    """Add one frame's objects to the per-class scores."""
-    for cls in CLASSES:
-        tg = [t for t in found if t.cls == cls]
-        pr = [p for p in preds if p.cls == cls]
-        s = scores[cls]
-        s.n += len(tg)
-        if not tg:
-            continue
-        hit = np.zeros(len(tg), dtype=bool)
-        if pr:
-            dist = np.linalg.norm(np.array([t.xy for t in tg])[:, None] - np.array([p.xy for p in pr])[None],
-                                  axis=2)
-            rows, cols = linear_sum_assignment(np.where(dist <= criteria.error_gate, dist, 1e6))
-            for r, c in zip(rows, cols, strict=True):
-                if dist[r, c] <= criteria.error_gate:
-                    s.errors.append(float(dist[r, c]))
-                if dist[r, c] <= criteria.hit_distance:
-                    hit[r] = True
-                    s.hits += 1
-                    s.by_source[pr[c].source] = s.by_source.get(pr[c].source, 0) + 1
-        s.missed += [f"{t.frame}:{t.cls}@({t.xy[0]:.1f},{t.xy[1]:.1f})" for t, h in zip(tg, hit, strict=True)
-                     if not h]
 
 
 def _camera_ground(frame: KittiObjectFrame, calib: Calibration, lidar: Plane | None) -> Plane | None:
@@ -161,10 +118,17 @@ class FrameInputs:
     calib: Calibration
     clusters: Clusters
     detections: Detections
-    targets: list[Target]
+    truth: FrameTruth
+    points: np.ndarray
+    lidar: LidarResult
+
+    @property
+    def targets(self) -> list[Target]:
+        return self.truth.targets
 
 
-def frame_inputs(root: Path, detect: Any, criteria: Criteria) -> Iterable[FrameInputs]:
+def frame_inputs(root: Path, detect: Any, criteria: Criteria,
+                 explain: bool = False) -> Iterable[FrameInputs]:
     """Run the LiDAR pipeline and the detector on each labelled frame."""
     from services.lidar.params import LidarParams
     from services.lidar.pipeline import process, to_messages
@@ -174,24 +138,67 @@ def frame_inputs(root: Path, detect: Any, criteria: Criteria) -> Iterable[FrameI
     for seq, frame in enumerate(iter_object_frames(root)):
         if frame.label_path is None:
             continue
-        calib = frame.calibration()
         points = frame.points()
         header = Header(stamp=float(seq), frame_id="velodyne", seq=seq)
-        clusters, _ = to_messages(process(points, lidar_params), header, lidar_params)
+        result = process(points, lidar_params, trace=explain)
+        clusters, _ = to_messages(result, header, lidar_params)
         image = frame.image()
         h, w = image.shape[:2]
         dets = Detections(header=header, image_width=w, image_height=h, detections=detect(image),
                           quality=assess(image))
-        yield FrameInputs(frame, calib, clusters, dets,
-                          targets(frame, points, calib, max_range=criteria.max_range,
-                                  min_points=criteria.min_points))
+        truth = frame_truth(frame, points, criteria)
+        yield FrameInputs(frame, truth.calib, clusters, dets, truth, points, result)
+
+
+def camera_saw(target: Target, detections: Sequence[Detection]) -> tuple[str, bool]:
+    """What the camera's boxes say of ``target`` (its label's 2D box): a sentence, and whether
+    a box of its class covers it at :data:`SEEN_IOU`."""
+    if not detections:
+        return "camera missed it (no boxes)", False
+    ious = iou_matrix(np.array([target.label.bbox]), np.array([d.box for d in detections]))[0]
+    k = int(np.argmax(ious))
+    d = detections[k]
+    right = COCO_TO_KITTI.get(d.label) in (("Pedestrian", "Cyclist") if target.cls != "Car" else ("Car",))
+    if ious[k] >= SEEN_IOU and right:
+        return f"camera saw it: '{d.label}' {d.score:.2f} at IoU {ious[k]:.2f}", True
+    if ious[k] <= 0:
+        return "camera missed it (no box overlaps it)", False
+    return f"camera missed it (best box '{d.label}' {d.score:.2f} at IoU {ious[k]:.2f})", False
+
+
+def why_missed(fi: FrameInputs, modality: str, preds: Sequence[Prediction], criteria: Criteria,
+               target: Target) -> str:
+    """Why ``modality`` has no right-class prediction at ``target``: the LiDAR's side (what
+    became of its points), the camera's (its boxes), the nearest prediction; and
+    ``association failed`` when both sensors had it and the fusion still missed it."""
+    parts = []
+    saw = clustered = False
+    if modality != "camera":
+        parts.append("lidar: " + why_lost(target, fi.points, fi.calib, fi.lidar, FusionParams(),
+                                          criteria.hit_distance))
+        centres = np.array([c.center[:2] for c in fi.clusters.clusters]).reshape(-1, 2)
+        clustered = bool(len(centres)) and float(
+            np.linalg.norm(centres - target.xy, axis=1).min()) <= criteria.hit_distance
+    if modality != "lidar":
+        text, saw = camera_saw(target, fi.detections.detections)
+        parts.append(text)
+    if preds:
+        dist = [float(np.linalg.norm(p.xy - target.xy)) for p in preds]
+        k = int(np.argmin(dist))
+        if dist[k] <= criteria.error_gate:
+            p = preds[k]
+            parts.append(f"nearest prediction {p.cls} [{p.source}] {p.what}, {dist[k]:.1f} m away")
+    if modality == "camera+lidar" and saw and clustered:
+        parts.append("association failed")
+    return "; ".join(parts)
 
 
 def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
-             criteria: Criteria | None = None) -> dict[str, dict[str, ClassScore]]:
-    """Scores per modality and class over the frames."""
+             criteria: Criteria | None = None,
+             explain: bool = False) -> dict[str, dict[str, ClassScore]]:
+    """Scores per modality and group over the frames."""
     crit = criteria or Criteria()
-    scores = {m: {c: ClassScore() for c in CLASSES} for m in MODALITIES}
+    scores = {m: new_scores() for m in MODALITIES}
     for fi in inputs:
         ground = _camera_ground(fi.frame, fi.calib, fi.clusters.ground)
         empty = fi.clusters.model_copy(update={"clusters": [], "hazards": [], "ground": ground,
@@ -206,62 +213,62 @@ def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
             result = fusion.fuse(clusters, dets)
             assert result.objects is not None
             preds = predictions(result.objects.objects, fi.detections.detections)
-            score(fi.targets, preds, scores[modality], crit)
+            score_frame(
+                fi.truth, preds, scores[modality], crit,
+                why_missed=partial(why_missed, fi, modality, preds, crit) if explain else None,
+                what_is=partial(what_was, fi.truth) if explain else None,
+            )
     return scores
 
 
-def overall(per_class: dict[str, ClassScore]) -> ClassScore:
-    total = ClassScore()
-    for s in per_class.values():
-        total.n += s.n
-        total.hits += s.hits
-        total.errors += s.errors
-        for k, v in s.by_source.items():
-            total.by_source[k] = total.by_source.get(k, 0) + v
-        total.missed += s.missed
-    return total
-
-
-def report(scores: dict[str, dict[str, ClassScore]]) -> dict[str, Any]:
+def report(scores: dict[str, dict[str, ClassScore]], explain: bool = False) -> dict[str, Any]:
     return {"modalities": {
-        m: {**{c: s.as_dict() for c, s in per.items()}, "overall": overall(per).as_dict()}
+        m: {**{c: s.as_dict(explain) for c, s in per.items()}, "overall": overall(per).as_dict(explain)}
         for m, per in scores.items()
     }}
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``sarbot eval fusion DIR [--json]``."""
+    """``sarbot eval fusion DIR... [--json] [--explain]``."""
     from services.vision.detector import Detector
     from services.vision.models import ModelError, model_path
     from services.vision.params import VisionParams
 
     parser = argparse.ArgumentParser(prog="sarbot eval fusion", description=__doc__.splitlines()[0])
-    parser.add_argument("dir", type=Path, help="KITTI object folder (velodyne/, image_2/, calib/, label_2/)")
+    parser.add_argument("dirs", type=Path, nargs="+",
+                        help="KITTI object folders (velodyne/, image_2/, calib/, label_2/)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--explain", action="store_true",
+                        help="list every missed object and every false prediction with the reason")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: installed)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     args = parser.parse_args(argv)
     crit = Criteria()
+    per_folder: dict[str, dict[str, dict[str, ClassScore]]] = {}
     try:
         detector = Detector(args.model or model_path(), VisionParams(threads=args.threads).detector_config())
-        scores = evaluate(frame_inputs(args.dir, detector.detect, crit), criteria=crit)
+        for d in args.dirs:
+            per_folder[str(d)] = evaluate(frame_inputs(d, detector.detect, crit, args.explain),
+                                          criteria=crit, explain=args.explain)
     except (ModelError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    result = report(scores)
+    if len(per_folder) > 1:
+        per_folder["pooled"] = {m: pooled([f[m] for f in per_folder.values()]) for m in MODALITIES}
     if args.json:
-        print(json.dumps(result))
+        print(json.dumps(folders_json({k: report(v, args.explain) for k, v in per_folder.items()})))
         return 0
     print(f"objects within {crit.max_range:.0f} m, in view, ≥ {crit.min_points} points; "
-          f"found = right class within {crit.hit_distance} m")
-    print(f"{'modality':<14}{'class':<12}{'n':>4}{'found':>7}{'accuracy':>10}{'median m':>10}")
-    for m, per in scores.items():
-        for cls, s in [*per.items(), ("overall", overall(per))]:
-            d = s.as_dict()
-            acc = "-" if d["accuracy"] is None else f"{d['accuracy']:.3f}"
-            err = "-" if d["median_error_m"] is None else f"{d['median_error_m']:.2f}"
-            print(f"{m:<14}{cls:<12}{s.n:>4}{s.hits:>7}{acc:>10}{err:>10}")
-        missed = overall(per).missed
-        if missed:
-            print(f"  {m} missed: {', '.join(missed)}")
+          f"found = right class within {crit.hit_distance} m; persons = Pedestrian + Cyclist + "
+          "Person_sitting")
+    print(f"{'folder, modality':<26}" + HEADER[26:])
+    for name, scores in per_folder.items():
+        for m, per in scores.items():
+            print("\n".join(render(per, f"{short(name)} {m}")))
+    if args.explain:
+        last = next(reversed(per_folder.values()))
+        for m, per in last.items():
+            for g, s in per.items():
+                print("\n".join([*(f"{m} missed {g}: {x}" for x in s.missed),
+                                 *(f"{m} false {g}: {x}" for x in s.false)]))
     return 0

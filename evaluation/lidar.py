@@ -20,6 +20,7 @@ import math
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -45,11 +46,11 @@ from evaluation.score3d import (
     FrameTruth,
     Prediction,
     folders_json,
-    nearest_labelled,
     new_scores,
     overall,
     score_frame,
     short,
+    what_was,
 )
 from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all
@@ -177,6 +178,16 @@ def frame_truth(frame: KittiObjectFrame, points: np.ndarray, criteria: Criteria)
                       labelled(frame, calib), dontcare_boxes(frame))
 
 
+def add_clustered(report: Report, truth: FrameTruth, centres: np.ndarray) -> None:
+    """Record, per group, whether each target has any of ``centres`` (K×2) within the hit
+    distance: the class-agnostic recall ``clustered`` (and the benchmark's baseline's)."""
+    for g, (classes, _) in GROUPS.items():
+        report.clustered[g] += [
+            bool(len(centres))
+            and float(np.linalg.norm(centres - t.xy, axis=1).min()) <= report.criteria.hit_distance
+            for t in truth.targets if t.cls in classes]
+
+
 def evaluate_frame(frame: KittiObjectFrame, params: LidarParams, report: Report,
                    explain: bool = False) -> None:
     """Run the stage on one frame and add its targets (and ground check) to ``report``."""
@@ -185,16 +196,12 @@ def evaluate_frame(frame: KittiObjectFrame, params: LidarParams, report: Report,
     result = process(cloud, params, trace=explain)
     truth = frame_truth(frame, cloud, crit)
     fparams = FusionParams()
-    centres = np.array([c.center[:2] for c in result.clusters]).reshape(-1, 2)
-    for g, (classes, _) in GROUPS.items():
-        report.clustered[g] += [
-            bool(len(centres)) and float(np.linalg.norm(centres - t.xy, axis=1).min()) <= crit.hit_distance
-            for t in truth.targets if t.cls in classes]
+    add_clustered(report, truth, np.array([c.center[:2] for c in result.clusters]).reshape(-1, 2))
     score_frame(
         truth, shape_predictions(result.clusters, fparams), report.scores, crit,
         why_missed=(lambda t: why_lost(t, cloud, truth.calib, result, fparams, crit.hit_distance))
         if explain else None,
-        what_is=(lambda p: f"{p.what}; {nearest_labelled(truth, p.xy)}") if explain else None,
+        what_is=partial(what_was, truth) if explain else None,
     )
     report.frames += 1
     if frame.plane_path is not None:
@@ -222,7 +229,7 @@ def render(reports: dict[str, Report], explain: bool = False) -> str:
     for name, rep in reports.items():
         for g in [*GROUPS, None]:
             s = rep.summary(g)
-            lines.append(f"{short(name):<22}{g or 'overall':<12}{s['n']:>4}{s['hits']:>6}"
+            lines.append(f"{short(name):<26}{g or 'overall':<12}{s['n']:>4}{s['hits']:>6}"
                          f"{_fmt(s['accuracy'], '.3f'):>9}{_fmt(s['precision'], '.3f'):>10}"
                          f"{s['fp']:>5}{_fmt(s['median_error_m'], '.2f'):>10}"
                          f"{_fmt(s['clustered'], '.3f'):>11}")

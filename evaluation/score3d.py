@@ -191,15 +191,13 @@ def score_frame(
             s.false.append(f"{line}: {what_is(p)}" if what_is else line)
 
 
-def nearest_labelled(truth: FrameTruth, xy: np.ndarray, gate: float = 3.0) -> str:
-    """What is labelled nearest to ``xy``, for a false prediction's explanation."""
-    if not truth.labelled:
-        return f"no labelled object within {gate:.0f} m"
-    d = [float(np.linalg.norm(lab.xy - xy)) for lab in truth.labelled]
-    k = int(np.argmin(d))
-    if d[k] > gate:
-        return f"no labelled object within {gate:.0f} m"
-    return f"nearest label {truth.labelled[k].type} {d[k]:.1f} m away"
+def what_was(truth: FrameTruth, pred: Prediction, gate: float = 3.0) -> str:
+    """A false prediction's explanation: what made it and what is labelled nearest to it."""
+    d = [float(np.linalg.norm(lab.xy - pred.xy)) for lab in truth.labelled]
+    k = int(np.argmin(d)) if d else -1
+    near = (f"nearest label {truth.labelled[k].type} {d[k]:.1f} m away" if d and d[k] <= gate
+            else f"no labelled object within {gate:.0f} m")
+    return f"{pred.what}; {near}"
 
 
 def short(folder: str) -> str:
@@ -215,11 +213,11 @@ def render(scores: dict[str, ClassScore], title: str) -> list[str]:
         acc = "-" if d["accuracy"] is None else f"{d['accuracy']:.3f}"
         prec = "-" if d["precision"] is None else f"{d['precision']:.3f}"
         err = "-" if d["median_error_m"] is None else f"{d['median_error_m']:.2f}"
-        lines.append(f"{short(title):<22}{g:<12}{s.n:>4}{s.hits:>6}{acc:>9}{prec:>10}{s.fp:>5}{err:>10}")
+        lines.append(f"{title:<26}{g:<12}{s.n:>4}{s.hits:>6}{acc:>9}{prec:>10}{s.fp:>5}{err:>10}")
     return lines
 
 
-HEADER = f"{'':<22}{'class':<12}{'n':>4}{'hits':>6}{'recall':>9}{'precision':>10}{'fp':>5}{'median m':>10}"
+HEADER = f"{'':<26}{'class':<12}{'n':>4}{'hits':>6}{'recall':>9}{'precision':>10}{'fp':>5}{'median m':>10}"
 
 
 def folders_json(reports: dict[str, dict[str, Any]]) -> dict[str, Any]:

@@ -61,3 +61,25 @@ def test_eval_fusion_meets_paper_000_on_kitti(data: Path, detect: Detect) -> Non
     assert fused["median_error_m"] < 0.5
     camera = result["modalities"]["camera"]["overall"]
     assert camera["accuracy"] < fused["accuracy"]  # as in paper 000's Table 1
+
+
+def test_eval_fusion_pools_folders_and_explains_every_miss_and_false_person(
+    data: Path, detect: Detect
+) -> None:
+    from evaluation.score3d import pooled
+
+    one = evaluate(frame_inputs(kitti(data), detect, Criteria(), explain=True), explain=True)
+    fused = one["camera+lidar"]
+    pool = pooled([fused, fused])
+    assert pool["persons"].n == 2 * fused["persons"].n and pool["Car"].fp == 2 * fused["Car"].fp
+    for modality, per in one.items():
+        for group, s in per.items():
+            assert len(s.missed) == s.n - s.hits, (modality, group)
+            assert len(s.false) == s.fp
+            assert all("nearest label" in x or "no labelled object" in x for x in s.false)
+            if modality != "camera":
+                assert all("lidar: " in x and "points:" in x for x in s.missed)
+            if modality != "lidar":
+                assert all("camera " in x for x in s.missed)
+    as_json = report(one, explain=True)["modalities"]["camera+lidar"]["persons"]
+    assert {"n", "hits", "accuracy", "precision", "fp", "median_error_m", "missed", "false"} <= set(as_json)

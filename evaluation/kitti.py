@@ -26,7 +26,8 @@ from common.geometry import project, transform
 from common.messages import Calibration
 
 #: Evaluated 2D class → KITTI label types counted for it.
-GT_TYPES = {"Pedestrian": ("Pedestrian", "Cyclist"), "Car": ("Car",)}
+GT_TYPES = {"Pedestrian": ("Pedestrian", "Cyclist"), "Car": ("Car",),
+            "persons": ("Pedestrian", "Cyclist", "Person_sitting")}
 #: Label types that neither count nor make a detection a false positive.
 IGNORED_TYPES = ("Van", "Truck", "Tram", "Person_sitting", "Misc", "DontCare")
 
@@ -119,18 +120,23 @@ def targets(frame: KittiObjectFrame, points: np.ndarray, calib: Calibration, *,
     return out
 
 
+def counts(lab: KittiLabel, cls: str, min_height: float, max_occlusion: int) -> bool:
+    """Whether a label is a counted object of 2D class ``cls``."""
+    return (lab.type in GT_TYPES[cls] and lab.bbox[3] - lab.bbox[1] >= min_height
+            and lab.occluded <= max_occlusion)
+
+
 def split_labels(
     labels: Sequence[KittiLabel], cls: str, min_height: float, max_occlusion: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(counted boxes, ignored boxes), each K×4 xyxy, of one frame for 2D class ``cls``."""
+    """(counted boxes, ignored boxes), each K×4 xyxy, of one frame for 2D class ``cls``;
+    the counted ones in the order of ``labels`` (:func:`counts`)."""
     counted: list[tuple[float, float, float, float]] = []
     ignored: list[tuple[float, float, float, float]] = []
     for lab in labels:
-        height = lab.bbox[3] - lab.bbox[1]
-        if lab.type in GT_TYPES[cls]:
-            ok = height >= min_height and lab.occluded <= max_occlusion
-            (counted if ok else ignored).append(lab.bbox)
-        elif lab.type in IGNORED_TYPES:
+        if counts(lab, cls, min_height, max_occlusion):
+            counted.append(lab.bbox)
+        elif lab.type in GT_TYPES[cls] or lab.type in IGNORED_TYPES:
             ignored.append(lab.bbox)
     return (np.array(counted, dtype=np.float64).reshape(-1, 4),
             np.array(ignored, dtype=np.float64).reshape(-1, 4))

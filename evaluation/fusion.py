@@ -230,9 +230,9 @@ def report(scores: dict[str, dict[str, ClassScore]], explain: bool = False) -> d
 
 def main(argv: list[str] | None = None) -> int:
     """``sarbot eval fusion DIR... [--json] [--explain]``."""
-    from services.vision.detector import Detector
-    from services.vision.models import ModelError, model_path
+    from services.vision.models import ModelError
     from services.vision.params import VisionParams
+    from services.vision.persons import build
 
     parser = argparse.ArgumentParser(prog="sarbot eval fusion", description=__doc__.splitlines()[0])
     parser.add_argument("dirs", type=Path, nargs="+",
@@ -246,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     crit = Criteria()
     per_folder: dict[str, dict[str, dict[str, ClassScore]]] = {}
     try:
-        detector = Detector(args.model or model_path(), VisionParams(threads=args.threads).detector_config())
+        detector = build(VisionParams(threads=args.threads), args.model)
         for d in args.dirs:
             per_folder[str(d)] = evaluate(frame_inputs(d, detector.detect, crit, args.explain),
                                           criteria=crit, explain=args.explain)

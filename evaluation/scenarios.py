@@ -355,9 +355,9 @@ def summary(results: dict[str, dict[str, Any]]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """``sarbot eval scenarios [--json] [--stride N] [--frames N] [--only NAME ...]``."""
     from services.sim.scene import SCENARIOS
-    from services.vision.detector import Detector
-    from services.vision.models import ModelError, model_path
+    from services.vision.models import ModelError
     from services.vision.params import VisionParams
+    from services.vision.persons import build
 
     parser = argparse.ArgumentParser(prog="sarbot eval scenarios", description=__doc__.splitlines()[0])
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -368,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stride < 1:
         parser.error("--stride must be ≥ 1")
     try:
-        detector = Detector(model_path(), VisionParams().detector_config())
+        detector = build(VisionParams())
     except ModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

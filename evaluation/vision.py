@@ -194,8 +194,10 @@ def kitti_frames(root: Path) -> Iterable[tuple[str, np.ndarray, Sequence[KittiLa
 
 def main(argv: list[str] | None = None) -> int:
     """``sarbot eval vision DIR... [--json] [--explain]``."""
-    from services.vision.detector import Detector, DetectorConfig
-    from services.vision.models import ModelError, model_path
+    from services.vision.detector import DetectorConfig
+    from services.vision.models import ModelError
+    from services.vision.params import VisionParams
+    from services.vision.persons import build
 
     parser = argparse.ArgumentParser(prog="sarbot eval vision", description=__doc__.splitlines()[0])
     parser.add_argument("dirs", type=Path, nargs="+", help="KITTI object folders (with image_2/, label_2/)")
@@ -203,7 +205,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--explain", action="store_true",
                         help="list every missed object and every false detection with the reason")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: installed)")
-    parser.add_argument("--no-tiles", action="store_true", help="whole-image pass only")
+    parser.add_argument("--no-tiles", action="store_true", help="whole-image pass only (COCO model)")
+    parser.add_argument("--coco-only", action="store_true",
+                        help="persons from the COCO model too (the old default), no person model")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     per_folder: dict[str, dict[str, ClassScore]] = {}
@@ -211,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         config = DetectorConfig(threads=args.threads, **EVAL_SETTINGS)
         if args.no_tiles:
             config.tile_aspect = None
-        detector = Detector(args.model or model_path(), config)
+        detector = build(VisionParams(threads=args.threads, person_model=not args.coco_only),
+                         args.model, coco_config=config)
         for d in args.dirs:
             per_folder[str(d)] = evaluate(kitti_frames(d), detector.detect, explain=args.explain)
     except (ModelError, DatasetError, FileNotFoundError) as exc:

@@ -272,20 +272,26 @@ class DetectorConfig:
     contain_threshold: float | None = 0.8
     roles: dict[str, Role] = field(default_factory=dict)
     max_detections: int = 300
+    #: Rename the model's labels (``{"Normal": "person", "Fall": "person"}``); classes that
+    #: share a name share thresholds, roles and NMS (one box per person, standing or fallen).
+    label_map: dict[str, str] = field(default_factory=dict)
 
 
 class Detector:
     """A YOLO model on onnxruntime; :meth:`detect` maps a BGR frame to :class:`Detection` s."""
 
-    def __init__(self, model: Path, config: DetectorConfig | None = None) -> None:
+    def __init__(self, model: Path | bytes, config: DetectorConfig | None = None,
+                 name: str | None = None) -> None:
+        """``model``: an ONNX file, or a serialized model (then ``name`` names it)."""
         import onnxruntime as ort
 
         self.config = config or DetectorConfig()
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = max(1, self.config.threads)
         opts.inter_op_num_threads = 1
-        self.session = ort.InferenceSession(str(model), opts, providers=["CPUExecutionProvider"])
-        self.model_name = Path(model).name
+        self.session = ort.InferenceSession(model if isinstance(model, bytes) else str(model), opts,
+                                            providers=["CPUExecutionProvider"])
+        self.model_name = name or (Path(model).name if not isinstance(model, bytes) else "model")
         meta = self.session.get_modelmeta().custom_metadata_map
         inp = self.session.get_inputs()[0]
         self.input_name = inp.name
@@ -298,9 +304,12 @@ class Detector:
             classes = int(heads[0][2])
         else:
             self.layout, classes = self._guess_layout(out_shapes, parse_names(meta))
-        self.names = parse_names(meta) or [str(k) for k in range(classes)]
-        if len(self.names) != classes:
-            raise ModelFormatError(f"{model}: {len(self.names)} names for {classes} classes")
+        names = parse_names(meta) or [str(k) for k in range(classes)]
+        if len(names) != classes:
+            raise ModelFormatError(f"{self.model_name}: {len(names)} names for {classes} classes")
+        self.names = [self.config.label_map.get(n, n) for n in names]
+        distinct = list(dict.fromkeys(self.names))
+        self.nms_class = np.array([distinct.index(n) for n in self.names], dtype=np.int64)
         self.input_hw = self._input_size(inp.shape, meta)
         self.thresholds = np.array([
             self.config.class_thresholds.get(n, self.config.score_threshold) for n in self.names
@@ -373,9 +382,10 @@ class Detector:
         ids = np.concatenate(all_ids)
         np.clip(boxes[:, [0, 2]], 0, w, out=boxes[:, [0, 2]])
         np.clip(boxes[:, [1, 3]], 0, h, out=boxes[:, [1, 3]])
-        keep = nms(boxes, scores, ids, self.config.iou_threshold)
+        groups = self.nms_class[ids]
+        keep = nms(boxes, scores, groups, self.config.iou_threshold)
         if self.config.contain_threshold is not None:
-            keep = merge_contained(boxes, scores, ids, keep, self.config.contain_threshold)
+            keep = merge_contained(boxes, scores, groups, keep, self.config.contain_threshold)
         keep = keep[: self.config.max_detections]
         return [
             Detection(

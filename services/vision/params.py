@@ -28,6 +28,14 @@ class VisionParams(BaseModel):
     tiling: bool = Field(default=True, description="add square tiles on wide frames")
     tile_aspect: float = Field(default=2.0, ge=1, description="tile frames wider than this")
     tile_size: int | None = Field(default=None, ge=32, description="tile side in pixels")
+    person_model: bool = Field(
+        default=True, description="persons from the person model (the COCO model's give way)")
+    person_model_threshold: float = Field(default=0.5, ge=0, le=1,
+                                          description="the person model's score for a person")
+    person_input_height: int = Field(default=640, ge=32, multiple_of=32,
+                                     description="the person model's input rows (short side)")
+    person_max_width: int = Field(default=2048, ge=32, multiple_of=32,
+                                  description="the person model's most input columns (long side)")
     floor: bool = Field(default=True, description="assess the floor and obstacles on it")
     lidar_floor: bool = Field(default=True, description="use LiDAR ground points for the floor")
     lidar_max_age_s: float = Field(default=0.5, gt=0, description="scan/frame stamp difference")
@@ -48,3 +56,9 @@ class VisionParams(BaseModel):
             tile_aspect=self.tile_aspect if self.tiling else None,
             tile_size=self.tile_size,
         )
+
+    def person_config(self) -> DetectorConfig:
+        """The person model's configuration: its threshold, one whole-frame pass."""
+        return DetectorConfig(score_threshold=self.person_model_threshold,
+                              iou_threshold=self.iou_threshold, threads=self.threads,
+                              tile_aspect=None)

@@ -23,10 +23,10 @@ from common.messages import (
     Header,
     PointCloud,
 )
-from services.vision.detector import Detector
 from services.vision.floor import FloorPlane, FloorResult, assess_floor, lidar_floor_mask
 from services.vision.frames import decode_image
 from services.vision.params import VisionParams
+from services.vision.persons import Detectors
 from services.vision.quality import assess
 
 
@@ -53,7 +53,7 @@ class LidarFloor:
 class Vision:
     """Everything per frame, independent of zenoh (the service wires it to the node)."""
 
-    def __init__(self, params: VisionParams, detector: Detector) -> None:
+    def __init__(self, params: VisionParams, detector: Detectors) -> None:
         self.params = params
         self.detector = detector
         self.calibration: Calibration | None = None

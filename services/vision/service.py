@@ -28,11 +28,11 @@ from common.messages import (
     PointCloud,
 )
 from common.node import Node, Publisher
-from services.vision.detector import Detector
 from services.vision.frames import ImageError
-from services.vision.models import ModelError, model_path
+from services.vision.models import ModelError
 from services.vision.overlay import overlay
 from services.vision.params import VisionParams
+from services.vision.persons import build
 from services.vision.pipeline import Vision
 
 
@@ -101,7 +101,7 @@ def serve(node: Node, settings: VisionSettings, vision: Vision) -> None:
 def main(argv: list[str] | None = None) -> int:
     settings = VisionSettings.load(argv, service="vision")
     try:
-        detector = Detector(settings.model or model_path(), settings.params.detector_config())
+        detector = build(settings.params, settings.model)
     except (ModelError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,92 @@
+"""The person model beside the COCO model: persons from the one trained on people.
+
+YOLOv3-tiny (COCO) misses most pedestrians of 30–60 px on KITTI's wide frames. The person
+model (:mod:`services.vision.models`: a YOLOv8 export with classes ``Normal`` and ``Fall``,
+both a person) sees them when it runs at the frame's own aspect: for each frame shape it
+gets an input of ``input_height`` rows and as many columns as the aspect needs (multiples
+of 32, at most ``max_width``; :mod:`services.vision.yolov8`), built once per shape. The
+COCO model still gives every other class (cars, obstacles); its person boxes give way to
+the person model's (:class:`Detectors`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from common.messages import Detection
+from services.vision import yolov8
+from services.vision.detector import Detector, DetectorConfig
+from services.vision.params import VisionParams
+
+#: The person model's labels, as the rest of sarbot names them.
+PERSON_LABELS = {"Normal": "person", "Fall": "person"}
+
+
+def _up32(x: float) -> int:
+    return max(32, int(math.ceil(x / 32.0)) * 32)
+
+
+class PersonModel:
+    """The person model at the input shape each frame's aspect needs."""
+
+    def __init__(self, model: Path, config: DetectorConfig, input_height: int = 640,
+                 max_width: int = 2048) -> None:
+        self._bytes = model.read_bytes()
+        self._name = model.name
+        self._config = replace(config, label_map={**PERSON_LABELS, **config.label_map},
+                               tile_aspect=None, input_size=None)
+        self.input_height = input_height
+        self.max_width = max_width
+        self._detectors: dict[tuple[int, int], Detector] = {}
+
+    def input_for(self, width: int, height: int) -> tuple[int, int]:
+        """(rows, columns) of the input for a ``width × height`` frame: the short side
+        ``input_height``, the long one as the aspect needs, at most ``max_width``."""
+        short, long_ = self.input_height, self.max_width
+        if width >= height:
+            return short, min(long_, max(short, _up32(short * width / max(1, height))))
+        return min(long_, max(short, _up32(short * height / max(1, width)))), short
+
+    def detector(self, width: int, height: int) -> Detector:
+        key = self.input_for(width, height)
+        if key not in self._detectors:
+            self._detectors[key] = Detector(yolov8.resize(self._bytes, *key), self._config,
+                                            name=f"{self._name}@{key[0]}x{key[1]}")
+        return self._detectors[key]
+
+    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
+        h, w = image_bgr.shape[:2]
+        return self.detector(w, h).detect(image_bgr)
+
+
+class Detectors:
+    """The COCO detector, with its person boxes replaced by the person model's when there is one."""
+
+    def __init__(self, coco: Detector, person: PersonModel | None = None) -> None:
+        self.coco = coco
+        self.person = person
+        self.model_name = coco.model_name + (f"+{person._name}" if person else "")
+
+    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
+        """Every detection of the frame, best first."""
+        dets = self.coco.detect(image_bgr)
+        if self.person is not None:
+            dets = [d for d in dets if d.label != "person"] + self.person.detect(image_bgr)
+        return sorted(dets, key=lambda d: -d.score)
+
+
+def build(params: VisionParams, coco: Path | None = None, person: Path | None = None,
+          coco_config: DetectorConfig | None = None) -> Detectors:
+    """The detectors ``params`` ask for: the installed models unless paths are given
+    (:class:`services.vision.models.ModelError` when one is missing)."""
+    from services.vision.models import model_path, person_model_path
+
+    detector = Detector(coco or model_path(), coco_config or params.detector_config())
+    if not params.person_model:
+        return Detectors(detector)
+    return Detectors(detector, PersonModel(person or person_model_path(), params.person_config(),
+                                           params.person_input_height, params.person_max_width))

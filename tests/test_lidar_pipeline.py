@@ -127,3 +127,25 @@ def test_repeated_points_and_a_flat_line_are_harmless() -> None:
     _assert_empty(process(same), "no ground")
     line = np.column_stack([np.linspace(1, 30, 3000), np.zeros((3000, 2)), np.ones(3000)])
     _assert_empty(process(line.astype(np.float32)), "no ground")
+
+
+def test_trace_says_what_became_of_every_point() -> None:
+    from services.lidar.pipeline import FATES
+
+    cloud = scan(SCENE)
+    far = np.array([[500.0, 0.0, 0.0, 1.0]])[:, : scan(SCENE).shape[1]]  # outside any region
+    cloud = np.vstack([cloud, far])
+    traced = process(cloud, trace=True)
+    assert process(cloud).fate is None  # the service does not pay for it
+    fate = traced.fate
+    assert fate is not None and len(fate) == len(cloud)
+    assert FATES[fate[-1]] == "outside the region"
+    xyz = cloud[:, :3]
+    in_box = (xyz[:, 0] > 5.95) & (xyz[:, 0] < 7.05) & (xyz[:, 1] > -1.05) & (xyz[:, 1] < 0.05) \
+        & (xyz[:, 2] > -0.2)  # the returns on the first box, above the floor
+    floor = (np.abs(xyz[:, 2] + 0.5) < 0.02) & (xyz[:, 0] > 3.0) & (xyz[:, 0] < 5.0) \
+        & (np.abs(xyz[:, 1]) < 3.0)  # open floor ahead
+    assert in_box.sum() > 20 and floor.sum() > 100
+    assert np.mean([FATES[k] == "clustered" for k in fate[in_box]]) > 0.9
+    assert np.mean([FATES[k] == "ground" for k in fate[floor]]) > 0.9
+    assert traced.clusters == process(cloud).clusters  # tracing changes no result

@@ -380,8 +380,8 @@ class Detector:
         boxes = np.concatenate(all_boxes)
         scores = np.concatenate(all_scores)
         ids = np.concatenate(all_ids)
-        np.clip(boxes[:, [0, 2]], 0, w, out=boxes[:, [0, 2]])
-        np.clip(boxes[:, [1, 3]], 0, h, out=boxes[:, [1, 3]])
+        boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)  # (out= on a fancy index writes a copy)
+        boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, h)
         groups = self.nms_class[ids]
         keep = nms(boxes, scores, groups, self.config.iou_threshold)
         if self.config.contain_threshold is not None:

@@ -4,7 +4,11 @@ Both run YOLOv3-tiny from the same Darknet files (the installed model and the .c
 kept beside it), on the same real photos, with the same thread count, in one run, calls
 interleaved.
 Per frame: sarbot's full ``Detector.detect`` (letterbox, inference, decoding, NMS) vs
-OpenCV's ``blobFromImage`` + ``forward`` + ``NMSBoxes``. Prints one JSON object (medians).
+OpenCV's ``blobFromImage`` + ``forward`` + ``NMSBoxes``.
+
+``defaults``: the vision stage's detectors at the new defaults (COCO model with tiles, plus
+the person model at the frame's aspect) against the old ones (the COCO model alone), on
+KITTI's wide frames and on the photos, calls interleaved. Prints one JSON object (medians).
 """
 
 from __future__ import annotations
@@ -22,8 +26,11 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.data import data_root  # noqa: E402
+from common.datasets.kitti import iter_object_frames  # noqa: E402
 from services.vision.detector import Detector, DetectorConfig  # noqa: E402
 from services.vision.models import darknet_files, model_path  # noqa: E402
+from services.vision.params import VisionParams  # noqa: E402
+from services.vision.persons import build  # noqa: E402
 
 
 def timed(
@@ -72,10 +79,26 @@ def opencv_detector(
     return infer, detect
 
 
+def defaults(photos: list[np.ndarray], threads: int, n: int) -> dict[str, object]:
+    """Median ms per frame of the detectors at the new defaults and at the old ones."""
+    new = build(VisionParams(threads=threads))
+    old = build(VisionParams(threads=threads, person_model=False))
+    kitti = [f.image() for f in list(iter_object_frames(data_root() / "kitti" / "object"))[:4]]
+    out: dict[str, object] = {"new": new.model_name, "old": old.model_name}
+    for name, images in (("kitti_1242x375", kitti), ("photos", photos)):
+        ours, base = timed(new.detect, old.detect, images, n)
+        out[name] = {"new_p50_ms": round(float(np.median(ours)), 1),
+                     "old_p50_ms": round(float(np.median(base)), 1),
+                     "ratio": round(float(np.median(ours) / np.median(base)), 2)}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=40, help="timed frames per engine")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--default-frames", type=int, default=8,
+                        help="timed frames per setting and image set for the defaults block")
     args = parser.parse_args(argv)
     photos = sorted((data_root() / "images" / "people").iterdir())
     frames = [img for img in (cv2.imread(str(p)) for p in photos) if img is not None]
@@ -100,6 +123,7 @@ def main(argv: list[str] | None = None) -> int:
         "baseline_inference_p50_ms": round(float(np.median(base_inf)), 2),
         "baseline": "OpenCV DNN readNetFromDarknet, blobFromImage + forward + NMSBoxesBatched",
         "speedup": round(float(np.median(base) / np.median(ours)), 2),
+        "defaults": defaults(frames, args.threads, args.default_frames),
     }
     print(json.dumps(result))
     return 0

@@ -11,7 +11,8 @@ its box centre (bird's eye; one prediction per object, Hungarian on distance):
 - ``camera``: detections only; each placed where the bottom centre of its box meets the
   ground (KITTI's road plane, ``planes/``, through the calibration; the LiDAR's ground
   plane for a folder without ``planes/``), pushed back by the class's typical half depth;
-- ``lidar``: clusters only; the class from the cluster's shape (:mod:`services.fusion.shapes`);
+- ``lidar``: clusters only; the class from the cluster's shape (:mod:`services.fusion.shapes`),
+  a person's only where the fusion reports it as a possible victim (what the center is told);
 - ``camera+lidar``: the fused objects (matched clusters labelled by the camera; the rest as
   the fusion publishes them: LiDAR-only clusters by shape, camera-only boxes on the ground).
 
@@ -50,6 +51,7 @@ from evaluation.kitti import Target
 from evaluation.lidar import frame_truth, why_lost
 from evaluation.score3d import (
     HEADER,
+    PERSON_CLASSES,
     SHAPE_TO_KITTI,
     ClassScore,
     Criteria,
@@ -84,7 +86,10 @@ def kitti_class(obj: FusedObject, ridden: np.ndarray) -> str | None:
                 iou_matrix(np.array([obj.image_box]), ridden).max() > 0.1:
             return "Cyclist"
         return cls
-    return SHAPE_TO_KITTI.get(obj.label)
+    cls = SHAPE_TO_KITTI.get(obj.label)
+    if cls in PERSON_CLASSES and obj.role != "victim":
+        return None  # a person-sized shape the fusion does not report as a person
+    return cls
 
 
 def predictions(objects: Sequence[FusedObject], detections: Sequence[Detection]) -> list[Prediction]:

@@ -40,6 +40,7 @@ from evaluation.kitti import Target, dontcare_boxes, labelled, points_in_box, ta
 from evaluation.score3d import (
     GROUPS,
     HEADER,
+    PERSON_CLASSES,
     SHAPE_TO_KITTI,
     ClassScore,
     Criteria,
@@ -54,6 +55,7 @@ from evaluation.score3d import (
 )
 from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all
+from services.fusion.victims import possible_victim
 from services.lidar.ground import PlaneFit
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import FATES, LidarResult, process
@@ -126,10 +128,13 @@ def check_ground(
 
 
 def shape_predictions(clusters: Sequence[Cluster], params: FusionParams) -> list[Prediction]:
-    """Each cluster as the KITTI class its shape says (:mod:`services.fusion.shapes`)."""
+    """Each cluster as the KITTI class its shape says (:mod:`services.fusion.shapes`); a
+    person's only where the fusion would report it as a possible victim without a camera."""
     out = []
     for c, shape in zip(clusters, classify_all(clusters, params), strict=True):
         cls = SHAPE_TO_KITTI.get(shape.label)
+        if cls in PERSON_CLASSES and not possible_victim(shape, params)[0]:
+            continue  # too unsure for the fusion to report a person
         if cls is not None:
             out.append(Prediction(cls, np.array(c.center), "lidar3d", describe_cluster(c, shape.label)))
     return out

@@ -17,7 +17,8 @@ its box centre (bird's eye; one prediction per object, Hungarian on distance):
   the fusion publishes them: LiDAR-only clusters by shape, camera-only boxes on the ground).
 
 COCO labels map to KITTI classes as person → Pedestrian (Cyclist when a bicycle or
-motorbike box overlaps it), car/truck/bus → Car, bicycle/motorbike → Cyclist.
+motorbike box overlaps it), car/truck/bus → Car; a bicycle or motorbike alone is no class
+(a parked bicycle is no person).
 ``median_error_m`` is over the objects with a prediction of their class within 3 m.
 """
 
@@ -71,8 +72,9 @@ from services.fusion.params import FusionParams
 from services.lidar.pipeline import LidarResult
 
 MODALITIES = ("camera", "lidar", "camera+lidar")
-COCO_TO_KITTI = {"person": "Pedestrian", "car": "Car", "truck": "Car", "bus": "Car",
-                 "bicycle": "Cyclist", "motorbike": "Cyclist", "motorcycle": "Cyclist"}
+#: A bicycle or motorbike box alone is a vehicle without its rider, no person: the person box
+#: on it is the Cyclist (``kitti_class``).
+COCO_TO_KITTI = {"person": "Pedestrian", "car": "Car", "truck": "Car", "bus": "Car"}
 RIDDEN = ("bicycle", "motorbike", "motorcycle")
 #: A camera box on a labelled object's box at this IoU saw it (KITTI's 2D criterion).
 SEEN_IOU = 0.5

@@ -6,8 +6,8 @@ interleaved.
 Per frame: sarbot's full ``Detector.detect`` (letterbox, inference, decoding, NMS) vs
 OpenCV's ``blobFromImage`` + ``forward`` + ``NMSBoxes``.
 
-``defaults``: the vision stage's detectors at the new defaults (COCO model with tiles, plus
-the person model at the frame's aspect) against the old ones (the COCO model alone), on
+``defaults``: the vision stage's detectors with the person model (COCO model with tiles,
+plus the person model at the frame's aspect) against without (the COCO model alone), on
 KITTI's wide frames and on the photos, calls interleaved. Prints one JSON object (medians).
 """
 
@@ -81,7 +81,7 @@ def opencv_detector(
 
 def defaults(photos: list[np.ndarray], threads: int, n: int) -> dict[str, object]:
     """Median ms per frame of the detectors at the new defaults and at the old ones."""
-    new = build(VisionParams(threads=threads))
+    new = build(VisionParams(threads=threads, person_model=True))
     old = build(VisionParams(threads=threads, person_model=False))
     kitti = [f.image() for f in list(iter_object_frames(data_root() / "kitti" / "object"))[:4]]
     out: dict[str, object] = {"new": new.model_name, "old": old.model_name}

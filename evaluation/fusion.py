@@ -249,11 +249,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="list every missed object and every false prediction with the reason")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: installed)")
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    parser.add_argument("--person-model", action="store_true",
+                        help="persons from the person model (services/vision/persons.py)")
     args = parser.parse_args(argv)
     crit = Criteria()
     per_folder: dict[str, dict[str, dict[str, ClassScore]]] = {}
     try:
-        detector = build(VisionParams(threads=args.threads), args.model)
+        detector = build(VisionParams(threads=args.threads, person_model=args.person_model), args.model)
         for d in args.dirs:
             per_folder[str(d)] = evaluate(frame_inputs(d, detector.detect, crit, args.explain),
                                           criteria=crit, explain=args.explain)

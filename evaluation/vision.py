@@ -206,8 +206,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="list every missed object and every false detection with the reason")
     parser.add_argument("--model", type=Path, default=None, help="ONNX model (default: installed)")
     parser.add_argument("--no-tiles", action="store_true", help="whole-image pass only (COCO model)")
-    parser.add_argument("--coco-only", action="store_true",
-                        help="persons from the COCO model too (the old default), no person model")
+    parser.add_argument("--person-model", action="store_true",
+                        help="persons from the person model (services/vision/persons.py)")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     per_folder: dict[str, dict[str, ClassScore]] = {}
@@ -215,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         config = DetectorConfig(threads=args.threads, **EVAL_SETTINGS)
         if args.no_tiles:
             config.tile_aspect = None
-        detector = build(VisionParams(threads=args.threads, person_model=not args.coco_only),
+        detector = build(VisionParams(threads=args.threads, person_model=args.person_model),
                          args.model, coco_config=config)
         for d in args.dirs:
             per_folder[str(d)] = evaluate(kitti_frames(d), detector.detect, explain=args.explain)

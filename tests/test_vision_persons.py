@@ -125,7 +125,7 @@ def test_the_installed_person_model_finds_the_people_of_real_photos(name: str, a
             pytest.fail(f"{path} is missing")
         pytest.skip(f"{path} is missing")
     image = cv2.imread(str(path))
-    dets = build(VisionParams(threads=1)).detect(image)
+    dets = build(VisionParams(threads=1, person_model=True)).detect(image)
     people = [d for d in dets if d.label == "person"]
     assert len(people) >= at_least and all(d.role == "victim" for d in people)
     h, w = image.shape[:2]

@@ -29,7 +29,9 @@ class VisionParams(BaseModel):
     tile_aspect: float = Field(default=2.0, ge=1, description="tile frames wider than this")
     tile_size: int | None = Field(default=None, ge=32, description="tile side in pixels")
     person_model: bool = Field(
-        default=True, description="persons from the person model (the COCO model's give way)")
+        default=False,
+        description="persons from the person model (the COCO model's give way); off by default "
+                    "until the synthetic site's scenario table holds with it")
     person_model_threshold: float = Field(default=0.5, ge=0, le=1,
                                           description="the person model's score for a person")
     person_input_height: int = Field(default=640, ge=32, multiple_of=32,

@@ -45,6 +45,7 @@ from common.messages import (
     Detection,
     Detections,
     FusedObject,
+    FusedObjects,
     Header,
     Plane,
 )
@@ -225,6 +226,28 @@ def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
                 why_missed=partial(why_missed, fi, modality, preds, crit) if explain else None,
                 what_is=partial(what_was, fi.truth) if explain else None,
             )
+    return scores
+
+
+def live_scores(root: Path, published: Iterable[tuple[int, FusedObjects, Sequence[Detection]]],
+                criteria: Criteria | None = None) -> dict[str, ClassScore]:
+    """camera+lidar scores of what a live pipeline published while replaying ``root``.
+
+    Each item is (the number of LiDAR points of the scan it was fused from, the
+    FusedObjects, the frame's detections or none): KITTI scans differ in point count, which
+    names the frame without trusting stamps. Scored as :func:`evaluate` scores its
+    ``camera+lidar`` run, so the two are comparable (``bench/pipeline.py``: live = offline).
+    """
+    crit = criteria or Criteria()
+    frames: dict[int, FrameTruth] = {}
+    for frame in iter_object_frames(root):
+        if frame.label_path is not None:
+            points = frame.points()
+            frames[len(points)] = frame_truth(frame, points, crit)
+    scores = new_scores()
+    for n_points, fused, dets in published:
+        if n_points in frames:
+            score_frame(frames[n_points], predictions(fused.objects, dets), scores, crit)
     return scores
 
 

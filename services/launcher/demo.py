@@ -4,7 +4,9 @@ Starts a server side (router, center) and a robot side (router, lidar, vision, f
 uplink, and a replay of the synthetic disaster site standing in for the drivers), each
 service its own OS process talking only through zenoh; shows progress while the site is
 replayed; then prints what the control center knows and checks it against the scene's
-ground truth. Exits 0 only if the center got every person of the scene.
+ground truth. Exits 0 only if the center got every person of the scene. ``--json`` adds a
+``pipeline`` block: the real-time figures of :mod:`services.launcher.probe`, measured from
+the first fused scan to the end of the replay.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from common.messages import DEFAULT_ROBOT_ID
 from common.net import free_port
 from common.node import get, open_session
 from services.launcher.cli import UpSettings, endpoint, plan
+from services.launcher.probe import PipelineProbe
 from services.launcher.supervisor import Supervisor
 
 #: A victim within this distance (m, site frame) of a person of the scene counts as found.
@@ -103,6 +106,14 @@ def check_people(truth: Any, victims: list[dict[str, Any]]) -> list[dict[str, An
     return out
 
 
+def keep_serving(sup: Supervisor, stop: threading.Event, url: str) -> None:
+    """``--dashboard``: everything keeps running (the replay has ended) until Ctrl-C."""
+    print(f"\nThe dashboard: {url}  (the server side keeps running; Ctrl-C stops it)", flush=True)
+    while not stop.wait(0.5):
+        sup.poll()
+    sup.stop()
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="sarbot demo", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -113,6 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--state-dir", type=Path, help="keep databases and logs here (default: a temp dir)")
     p.add_argument("--timeout", type=float, default=110.0, help="give up after S seconds")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--dashboard", action="store_true",
+                   help="keep the server side and the dashboard running after the replay (Ctrl-C ends)")
+    p.add_argument("--dashboard-port", type=int, default=8080, help="the dashboard's port on 127.0.0.1")
     args = p.parse_args(argv)
 
     from services.sim.render import Simulator
@@ -131,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         "robot_id": args.robot_id, "robot_port": free_port(), "server_port": free_port(),
         "state_dir": state, "source": source, "log_level": "INFO",
         "replay_args": ["--speed", str(args.speed), "--no-progress"],
+        "dashboard": args.dashboard, "dashboard_port": args.dashboard_port,
     })
     log_path = state / "demo.log"
     log = log_path.open("w")
@@ -151,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
         if session is None:
             return 130
         replay = sup.child("replay")
+        probe = PipelineProbe(session, args.robot_id, {
+            n: pid for n in (*settings.robot_services, *settings.server_services)
+            if (pid := sup.pid(n)) is not None})
+        measuring = False
         stats: dict[str, Any] | None = None
         last_change, last_count = time.monotonic(), -1
         while not stop.is_set():
@@ -164,6 +183,11 @@ def main(argv: list[str] | None = None) -> int:
             if stored != last_count:
                 last_change, last_count = now, stored
             elapsed = now - t0
+            if not measuring and replay.state == "running" and probe.fused_seen():
+                probe.start()  # from the first fused scan to the end of the replay
+                measuring = True
+            elif measuring and replay.state != "running" and "pipeline" not in result:
+                result["pipeline"] = probe.stop()
             if replay.state == "running":
                 msg = f"replaying the site {bar(elapsed, expected_s + 8)}  reports at center: {stored}"
             else:
@@ -173,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
                 break
             stop.wait(0.5)
         print(file=err)
+        if measuring and "pipeline" not in result:
+            result["pipeline"] = probe.stop()
         for name in VIEWS:
             data = query(session, keys.center(name) + "?limit=1000") or {"items": []}
             result[name] = data.get("items", [])
@@ -182,8 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if session is not None:
             session.close()
-        sup.stop()
-        log.close()
+        if not args.dashboard or stop.is_set():
+            sup.stop()
+            log.close()
     found = all(c["found"] for c in result.get("people_check", [])) and bool(truth.people)
     result["ok"] = found
     if args.json:
@@ -199,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"(nearest victim {c['nearest_victim_m']} m)")
         print(f"\n{'OK' if found else 'FAILED'}: {sum(c['found'] for c in result.get('people_check', []))}"
               f" of {len(truth.people)} people reported, in {result.get('elapsed_s')} s")
+    if args.dashboard and not stop.is_set():
+        keep_serving(sup, stop, f"http://127.0.0.1:{args.dashboard_port}/")
+        log.close()
     if not args.state_dir and found:
         shutil.rmtree(state, ignore_errors=True)
     return 0 if found else 1

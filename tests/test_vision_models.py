@@ -209,7 +209,11 @@ def test_verify_detects_a_damaged_file(tmp_path: Path) -> None:
     copy.mkdir()
     for f in src.iterdir():
         (copy / f.name).write_bytes(f.read_bytes())
-    assert models.verify(copy)["files"] == 4
+    person = models.person_dir(copy)  # the person model's folder beside it
+    person.mkdir()
+    for f in models.person_dir(src).iterdir():
+        (person / f.name).write_bytes(f.read_bytes())
+    assert models.verify(copy)["files"] == 5  # 4 COCO files and the person model
     names = bytearray((copy / "coco.names").read_bytes())
     names[0] ^= 0x20
     (copy / "coco.names").write_bytes(bytes(names))

@@ -10,13 +10,14 @@ import argparse
 import contextlib
 import os
 import signal
+import sys
 import threading
 from pathlib import Path
 
 import zenoh
 
 from common import log as logs
-from common.config import DEFAULT_ENDPOINT, NodeSettings
+from common.config import DEFAULT_ENDPOINT, ConfigError, NodeSettings
 from common.node import open_session
 
 #: Seconds a command waits for its router by default.
@@ -25,6 +26,17 @@ DEFAULT_WAIT_S = 10.0
 
 class NoRouter(ConnectionError):
     """No zenoh router answered in time; the message is the one line a person reads."""
+
+
+#: What a command's set-up may fail with: no router, bad settings, an unusable path or value.
+SETUP_ERRORS = (NoRouter, ConfigError, OSError, ValueError)
+
+
+def setup_failure(exc: BaseException) -> int:
+    """Say in one line why a command could not start; its exit code: 1 when no router
+    answered, 2 for bad settings, paths or values."""
+    print(f"error: {exc}", file=sys.stderr)
+    return 1 if isinstance(exc, NoRouter) else 2
 
 
 def add_wait_argument(parser: argparse.ArgumentParser, default: float = DEFAULT_WAIT_S) -> None:

@@ -17,8 +17,8 @@ from typing import Any
 import msgpack
 import zenoh
 
-from common.config import ConfigError, NodeSettings
-from common.connect import NoRouter, add_wait_argument, router_session
+from common.config import NodeSettings
+from common.connect import SETUP_ERRORS, add_wait_argument, router_session, setup_failure
 from common.node import GetReply, get
 
 #: Columns shown for the items of each list query (others: the first item's keys).
@@ -145,12 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = NodeSettings.build(overrides, args.config)
         session = router_session(settings, args.wait, "sarbot query")
-    except (ConfigError, ValueError) as exc:
-        print(f"sarbot query: {exc}", file=sys.stderr)
-        return 2
-    except NoRouter as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except SETUP_ERRORS as exc:
+        return setup_failure(exc)
     try:
         replies = get(session, args.selector, timeout=args.timeout)
     except zenoh.ZError as exc:

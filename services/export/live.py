@@ -22,8 +22,8 @@ import foxglove
 import zenoh
 
 from common.codec import DecodeError, decode
-from common.config import ConfigError, NodeSettings
-from common.connect import NoRouter, add_wait_argument, wait_for_router
+from common.config import NodeSettings
+from common.connect import SETUP_ERRORS, add_wait_argument, setup_failure, wait_for_router
 from common.node import Node
 from services.export.foxglove_out import convert
 from services.export.scene import SensorFrames
@@ -105,12 +105,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = NodeSettings.build(overrides, args.config)
         wait_for_router(settings, args.wait, "sarbot foxglove")
-    except NoRouter as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except SETUP_ERRORS as exc:
+        return setup_failure(exc)
     context = foxglove.Context()
     try:
         server = foxglove.start_server(name="sarbot", host=args.host, port=args.port, context=context)

@@ -6,8 +6,7 @@ import argparse
 import json
 import sys
 
-from common.config import ConfigError
-from common.connect import NoRouter, add_wait_argument, wait_for_router, writable_output
+from common.connect import SETUP_ERRORS, add_wait_argument, setup_failure, wait_for_router, writable_output
 from common.datasets import DatasetError
 from common.datasets.mcapio import mcap_files, recording_info
 from services.record.info import info_dict, info_table
@@ -33,12 +32,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = RecordSettings.from_args(args, service="record")
         writable_output(settings.output)  # before waiting: a typo fails at once
         wait_for_router(settings, args.wait, "sarbot record")
-    except NoRouter as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except (ConfigError, OSError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except SETUP_ERRORS as exc:
+        return setup_failure(exc)
     return run(settings, as_json=args.json)
 
 

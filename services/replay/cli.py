@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from common.config import ConfigError
-from common.connect import NoRouter, add_wait_argument, wait_for_router
+from common.connect import SETUP_ERRORS, add_wait_argument, setup_failure, wait_for_router
 from services.replay.service import ReplaySettings, run
 
 
@@ -30,12 +29,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = ReplaySettings.from_args(args, service="replay")
         wait_for_router(settings, args.wait, "sarbot replay")
-    except NoRouter as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except (ConfigError, ValueError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    except SETUP_ERRORS as exc:
+        return setup_failure(exc)
     return run(settings, as_json=args.json)
 
 

@@ -10,11 +10,13 @@ extents, the origin, ``generation``) changes only after COMMIT.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import sqlite3
 import time
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -59,12 +61,21 @@ class Ingest(StoreBase):
     def ingest(self, reports: Sequence[Report], now: float | None = None) -> list[Ingested]:
         """Store a batch in one transaction (one fsync); returns once it is committed."""
         now = time.time() if now is None else now
+        with self._transaction() as (_, batch):
+            out = [self._ingest_one(r, now, batch) for r in reports]
+        return out
+
+    @contextlib.contextmanager
+    def _transaction(self) -> Iterator[tuple[sqlite3.Connection, _Batch]]:
+        """One write transaction (one fsync); what it changes in memory (counters, extents,
+        the geographic origin, the generation that invalidates cached replies) is applied
+        only once it has committed."""
         batch = _Batch(Counter(), {}, {})
         with self._wlock:
             w = self._w
             w.execute("BEGIN IMMEDIATE")
             try:
-                out = [self._ingest_one(r, now, batch) for r in reports]
+                yield w, batch
                 self._flush(batch)
                 w.execute("COMMIT")
             except BaseException:
@@ -77,7 +88,6 @@ class Ingest(StoreBase):
             if batch.geo is not None and self.geo is None:
                 self.geo = batch.geo
             self.generation += 1
-        return out
 
     def _position(self, r: Report, batch: _Batch) -> tuple[float, float, float] | None:
         geo = self.geo or batch.geo
@@ -305,49 +315,37 @@ class Ingest(StoreBase):
         """
         now = time.time() if now is None else now
         live = sorted(set(services))
-        batch = _Batch(Counter(), {}, {})
         kinds: list[str] = []
-        with self._wlock:
-            w = self._w
-            w.execute("BEGIN IMMEDIATE")
-            try:
-                row = w.execute("SELECT online, services FROM robots WHERE robot = ?",
-                                (robot,)).fetchone()
-                online, before = (bool(row[0]), set(json.loads(row[1]))) if row else (False, set())
-                if row is None:
-                    w.execute("INSERT INTO robots (robot, first_seen) VALUES (?, ?)", (robot, now))
-                if live and not online:
-                    kinds.append("robot_online")
-                    w.execute("UPDATE robots SET online = 1, online_since = ?, services = ? "
-                              "WHERE robot = ?", (now, json.dumps(live), robot))
-                    self._incident(now, "robot_online", robot, None, None, None,
-                                   f"robot {robot} online ({', '.join(live)})", batch)
-                elif not live and online:
-                    kinds.append("robot_offline")
-                    w.execute("UPDATE robots SET online = 0, offline_since = ?, services = '[]' "
-                              "WHERE robot = ?", (now, robot))
-                    self._incident(now, "robot_offline", robot, None, None, None,
-                                   f"robot {robot} offline (was running {', '.join(sorted(before))})",
-                                   batch)
-                elif online:
-                    for name in sorted(before - set(live)):
-                        kinds.append("service_down")
-                        self._incident(now, "service_down", robot, None, None, None,
-                                       f"service {name} on {robot} stopped", batch)
-                    for name in sorted(set(live) - before):
-                        kinds.append("service_up")
-                        self._incident(now, "service_up", robot, None, None, None,
-                                       f"service {name} on {robot} started", batch)
-                    w.execute("UPDATE robots SET services = ? WHERE robot = ?",
-                              (json.dumps(live), robot))
-                self._flush(batch)
-                w.execute("COMMIT")
-            except BaseException:
-                if w.in_transaction:
-                    w.execute("ROLLBACK")
-                raise
-            self._counters.update(batch.counters)
-            self.generation += 1
+        with self._transaction() as (w, batch):
+            row = w.execute("SELECT online, services FROM robots WHERE robot = ?",
+                            (robot,)).fetchone()
+            online, before = (bool(row[0]), set(json.loads(row[1]))) if row else (False, set())
+            if row is None:
+                w.execute("INSERT INTO robots (robot, first_seen) VALUES (?, ?)", (robot, now))
+            if live and not online:
+                kinds.append("robot_online")
+                w.execute("UPDATE robots SET online = 1, online_since = ?, services = ? "
+                          "WHERE robot = ?", (now, json.dumps(live), robot))
+                self._incident(now, "robot_online", robot, None, None, None,
+                               f"robot {robot} online ({', '.join(live)})", batch)
+            elif not live and online:
+                kinds.append("robot_offline")
+                w.execute("UPDATE robots SET online = 0, offline_since = ?, services = '[]' "
+                          "WHERE robot = ?", (now, robot))
+                self._incident(now, "robot_offline", robot, None, None, None,
+                               f"robot {robot} offline (was running {', '.join(sorted(before))})",
+                               batch)
+            elif online:
+                for name in sorted(before - set(live)):
+                    kinds.append("service_down")
+                    self._incident(now, "service_down", robot, None, None, None,
+                                   f"service {name} on {robot} stopped", batch)
+                for name in sorted(set(live) - before):
+                    kinds.append("service_up")
+                    self._incident(now, "service_up", robot, None, None, None,
+                                   f"service {name} on {robot} started", batch)
+                w.execute("UPDATE robots SET services = ? WHERE robot = ?",
+                          (json.dumps(live), robot))
         return kinds
 
 

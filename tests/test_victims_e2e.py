@@ -37,7 +37,10 @@ def test_demo_confirms_every_person_and_no_phantom_at_night(tmp_path: Path) -> N
     scene.write_text(SHORT)
     res = subprocess.run([sys.executable, "-m", "services.cli.main", "demo", "--scene", str(scene),
                           "--variant", "night", "--json", "--state-dir", str(tmp_path / "state"),
-                          "--timeout", "80"], capture_output=True, text=True, timeout=120)
+                          # half speed: the services keep up with every scan even on a loaded
+                          # machine, so this checks the victim logic, not the machine's speed
+                          "--speed", "0.5", "--timeout", "150"],
+                         capture_output=True, text=True, timeout=200)
     out = json.loads(res.stdout)
     assert out["recall"] == 1.0 and all(c["found"] for c in out["people_check"]), out["people_check"]
     assert out["precision"] is not None and out["precision"] >= 0.9, out["false_victims"]

@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from common.datasets.kitti import iter_object_frames
 from services.vision.quality import assess, dark_channel, haze_level
 
 
@@ -69,3 +70,15 @@ def test_grey_and_tiny_frames_work() -> None:
     q = assess(grey)
     assert 0.4 < q.brightness < 0.6
     assert assess(np.zeros((1, 1, 3), np.uint8)).reason == "dark"
+
+
+def test_haze_equals_the_direct_formula_on_a_real_frame(data: Path) -> None:
+    """The channel minimum taken plane by plane (fast) gives He et al.'s figure exactly."""
+    img = next(iter(iter_object_frames(data / "kitti" / "object"))).image()
+    kernel = cv2.getStructuringElement(cv2.MORPH_RECT, (15, 15))
+    f = img.astype(np.float32)
+    dark = cv2.erode(f.min(axis=2), kernel)
+    n = dark.size // 1000
+    airlight = np.maximum(f.reshape(-1, 3)[np.argpartition(dark.reshape(-1), -n)[-n:]].mean(axis=0), 1.0)
+    expected = float(cv2.erode(np.minimum(f / airlight, 1.0).min(axis=2), kernel).mean())
+    assert haze_level(img, 15) == expected

@@ -12,6 +12,8 @@ figures do not depend on the camera's resolution):
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -44,10 +46,22 @@ def _work_copy(image: np.ndarray) -> np.ndarray:
                       interpolation=cv2.INTER_AREA)
 
 
+def _planes(image: np.ndarray) -> list[np.ndarray]:
+    return [np.asarray(p) for p in cv2.split(image)] if image.ndim == 3 else [image]
+
+
+def _channel_min(channels: list[np.ndarray]) -> np.ndarray:
+    """Element-wise minimum of the channel planes (``min(axis=2)`` is ~10× slower on HWC)."""
+    return functools.reduce(np.minimum, channels)
+
+
+def _erode(plane: np.ndarray, patch: int) -> np.ndarray:
+    return cv2.erode(plane, cv2.getStructuringElement(cv2.MORPH_RECT, (patch, patch)))
+
+
 def dark_channel(image: np.ndarray, patch: int = 15) -> np.ndarray:
     """Per-pixel minimum over the colour channels and a ``patch``×``patch`` neighbourhood."""
-    per_pixel = image.min(axis=2) if image.ndim == 3 else image
-    return cv2.erode(per_pixel, cv2.getStructuringElement(cv2.MORPH_RECT, (patch, patch)))
+    return _erode(_channel_min(_planes(image)), patch)
 
 
 def haze_level(image: np.ndarray, patch: int = 15) -> float:
@@ -59,8 +73,10 @@ def haze_level(image: np.ndarray, patch: int = 15) -> float:
     brightest = np.argpartition(dark.reshape(-1), -n)[-n:]
     pixels = img.reshape(-1, img.shape[2] if img.ndim == 3 else 1)[brightest]
     airlight = np.maximum(pixels.mean(axis=0), 1.0)
-    normalised = np.minimum(img / airlight, 1.0)
-    return float(dark_channel(normalised, patch).mean())
+    # min over channels of min(img / A, 1) = min(min over channels of img_c / A_c, 1)
+    per_pixel = np.minimum(
+        _channel_min([p / a for p, a in zip(_planes(img), airlight, strict=True)]), 1.0)
+    return float(_erode(per_pixel, patch).mean())
 
 
 def assess(image_bgr: np.ndarray, thresholds: QualityThresholds | None = None) -> ImageQuality:

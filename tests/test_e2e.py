@@ -106,8 +106,10 @@ def test_kitti_through_the_whole_system(procs, data: Path, tmp_path: Path) -> No
 
 
 def test_demo_reports_the_synthetic_sites_people_openings_and_hazards(tmp_path: Path) -> None:
-    res = subprocess.run([*SARBOT, "demo", "--json", "--state-dir", str(tmp_path)],
-                         capture_output=True, text=True, timeout=240)
+    # Half speed: the services keep up with every scan even on a loaded machine, so this
+    # checks what the pipeline concludes, not the machine's speed (bench/pipeline.py does).
+    res = subprocess.run([*SARBOT, "demo", "--json", "--speed", "0.5", "--state-dir", str(tmp_path)],
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     out = json.loads(res.stdout)
     assert out["ok"] and all(c["found"] for c in out["people_check"])

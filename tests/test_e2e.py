@@ -89,9 +89,9 @@ def test_kitti_through_the_whole_system(procs, data: Path, tmp_path: Path) -> No
     outbox = tmp_path / "outbox-r1.sqlite"
     db = tmp_path / "center.sqlite"
 
-    def ids(path: Path, table: str) -> list[str]:
+    def ids(path: Path, table: str, where: str = "") -> list[str]:
         with sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=5) as conn:
-            return [r[0] for r in conn.execute(f"SELECT report_id FROM {table}")]
+            return [r[0] for r in conn.execute(f"SELECT report_id FROM {table} {where}")]
 
     def everything_stored() -> bool:
         sent = set(ids(outbox, "outbox"))
@@ -102,7 +102,9 @@ def test_kitti_through_the_whole_system(procs, data: Path, tmp_path: Path) -> No
     up.p.wait(30)
     stored = ids(db, "reports")
     assert len(stored) == len(set(stored)), "a report was stored twice"
-    assert set(ids(outbox, "outbox")) <= set(stored)
+    # Reports fusion made while everything shut down may still be pending: they stay in the
+    # outbox for the next run. Every report the center acknowledged is stored.
+    assert set(ids(outbox, "outbox", "WHERE delivered IS NOT NULL")) <= set(stored)
 
 
 def test_demo_reports_the_synthetic_sites_people_openings_and_hazards(tmp_path: Path) -> None:

@@ -1,8 +1,9 @@
 # One image for every sarbot service, robot side and server side (docker-compose.yml).
 # Build from the repository root: docker build -f deploy/Dockerfile -t sarbot/sarbot:local .
-# Base image: a tag until its digest is pinned (`docker buildx imagetools inspect python:3.11-slim`
-# on a machine that reaches Docker Hub, then FROM python:3.11-slim@sha256:...).
-FROM python:3.11-slim
+# Base image pinned by its multi-platform index digest: Python 3.11.16 on Debian bookworm, as
+# recorded by docker-library/repo-info (repos/python/remote/3.11-slim-bookworm.md, 2026-08-25).
+# Bump deliberately: `docker buildx imagetools inspect python:3.11-slim-bookworm` prints the new one.
+FROM python:3.11-slim-bookworm@sha256:fe556eaffd0d96abd8685b83bb8a69addd0dc730fa193669a7df0d49ddcfac02
 
 ENV PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \

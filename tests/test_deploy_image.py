@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import fnmatch
+import re
 import shlex
 
 from tests.helpers import REPO
@@ -46,7 +47,9 @@ def dockerignored(path: str) -> bool:
 
 def test_base_image_entrypoint_and_model_cache() -> None:
     ins = instructions()
-    assert ins[0] == ("FROM", "python:3.11-slim")
+    word, base = ins[0]
+    assert word == "FROM" and base.startswith("python:3.11-slim"), base
+    assert re.fullmatch(r"[^@]+@sha256:[0-9a-f]{64}", base), f"base image not pinned by digest: {base}"
     env = " ".join(args for word, args in ins if word == "ENV")
     assert "SARBOT_MODELS=/opt/sarbot/models" in env
     assert ("ENTRYPOINT", '["sarbot"]') in ins

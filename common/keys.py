@@ -34,8 +34,10 @@ ROOT = "sar"
 CENTER = "center"
 _CHUNK = re.compile(ID_PATTERN)
 M = TypeVar("M", bound=Message)
-#: ``sensor``: drop under congestion, express; ``events``: block, reliable (see common.node).
-QoS = Literal["sensor", "events"]
+#: ``sensor``: drop under congestion, express; ``state``: the same for small sensor streams
+#: (odometry, 2D scans), one priority above the bulk ones so a point cloud or an image filling
+#: the transmit queue never pushes them out; ``events``: block, reliable (see common.node).
+QoS = Literal["sensor", "state", "events"]
 
 
 class InvalidKey(ValueError):
@@ -126,9 +128,12 @@ CAMERA_IMAGE = Topic("sar/{robot}/sensor/camera/{cam}/image", CompressedImage,
 LIDAR3D_POINTS = Topic("sar/{robot}/sensor/lidar3d/{lidar}/points", PointCloud,
                        "lidar3d driver, replay", "float32 N×4 scan (x y z intensity), sensor frame")
 LIDAR2D_SCAN = Topic("sar/{robot}/sensor/lidar2d/{lidar}/scan", LaserScan,
-                     "lidar2d driver, replay", "2D range scan")
+                     "lidar2d driver, replay", "2D range scan", qos="state")
 ODOM = Topic("sar/{robot}/sensor/odom", Odometry, "odom driver, replay",
-             "pose of base in the site frame")
+             "pose of base in the site frame", qos="state")
+#: How each sensor kind is published (replay publishes recordings the way the drivers do).
+SENSOR_QOS: dict[type[Message], QoS] = {
+    t.kind: t.qos for t in (CAMERA_IMAGE, LIDAR3D_POINTS, LIDAR2D_SCAN, ODOM)}
 CALIB = Topic("sar/{robot}/calib", Calibration,
               "the robot's calibration owner (driver or replay), queryable",
               "intrinsics and sensor transforms")

@@ -234,7 +234,8 @@ _CONCURRENT: contextlib.nullcontext[None] = contextlib.nullcontext()
 
 
 class Publisher(Generic[M]):
-    """A typed publisher: ``sensor`` QoS drops under congestion and is express; ``events``
+    """A typed publisher: ``sensor`` and ``state`` QoS drop under congestion and are express
+    (``state`` one priority higher: zenoh keeps a transmit queue per priority); ``events``
     blocks and is reliable, so nothing is lost silently."""
 
     def __init__(self, node: Node, key: str, kind: type[M], qos: QoS, history: int = 0) -> None:
@@ -242,13 +243,13 @@ class Publisher(Generic[M]):
             raise keys.InvalidKey(f"cannot publish on a wildcard key {key!r}")
         self.key, self.kind, self.qos = key, kind, qos
         self._node = node
-        sensor = qos == "sensor"
+        sensor = qos != "events"
         options: dict[str, Any] = {
             "encoding": zenoh.Encoding(encoding_of(kind)),
             "congestion_control": zenoh.CongestionControl.DROP if sensor else zenoh.CongestionControl.BLOCK,
             "express": sensor,
             "reliability": zenoh.Reliability.BEST_EFFORT if sensor else zenoh.Reliability.RELIABLE,
-            "priority": zenoh.Priority.DATA if sensor else zenoh.Priority.DATA_HIGH,
+            "priority": zenoh.Priority.DATA if qos == "sensor" else zenoh.Priority.DATA_HIGH,
         }
         self._pub: Any
         if history > 0:

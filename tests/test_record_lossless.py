@@ -3,7 +3,7 @@
 counted losses == published, exactly, on every key; the recorder drops nothing itself.
 Known sequences on every sensor kind at their real rates and sizes (camera 10 Hz JPEG, 3D
 LiDAR 10 Hz 120k points, 2D LiDAR 40 Hz, odometry 50 Hz), published as the drivers do
-(sensor QoS), through a real router into a real ``sarbot record --foxglove``; then the file,
+(their topics' QoS), through a real router into a real ``sarbot record --foxglove``; then the file,
 and its Foxglove copy, are counted key by key."""
 
 from __future__ import annotations
@@ -56,11 +56,11 @@ def streams() -> dict[str, tuple[float, Any]]:
 
 
 def publish(node: Node, key: str, rate: float, make: Any, sent: Counter[str], stop: float) -> None:
-    """Publish seq 0, 1, 2 ... at ``rate`` until ``stop`` (monotonic), as a driver does (sensor
-    QoS: dropped under congestion). The first and the last go reliably, so that any true
+    """Publish seq 0, 1, 2 ... at ``rate`` until ``stop`` (monotonic), as a driver does (its
+    topic's QoS: dropped under congestion, the small streams one priority up). The first and the last go reliably, so that any true
     loss lies between two received seqs, where the recorder must count it."""
     msg0: Message = make(0)
-    pub = node.publisher(key, type(msg0), qos="sensor")
+    pub = node.publisher(key, type(msg0), qos=keys.SENSOR_QOS[type(msg0)])
     fence = node.publisher(key, type(msg0), qos="events")
     fence.put(msg0)
     sent[key] += 1
@@ -108,6 +108,8 @@ def test_every_published_message_is_recorded_and_losses_are_counted_per_key(
     assert summary["lost"] == sum(lost.values()) and not any(
         v["restarts"] for v in summary["lost_by_key"].values())
     print(f"published {dict(sent)}, stored {dict(stored)}, lost upstream {lost}")
+    # odometry and 2D scans ride their own priority queue: the bulk streams never push them out
+    assert not lost.get(keys.odom(ROBOT)) and not lost.get(keys.lidar2d_scan(ROBOT)), lost
     # --foxglove: the same messages with Foxglove's schemas beside the recording
     with (tmp_path / "rec.foxglove.mcap").open("rb") as f:
         summary_fg = make_reader(f).get_summary()

@@ -24,14 +24,12 @@ from common.codec import DecodeError, decode, encode
 from common.datasets import DatasetError
 from common.datasets.calib import CalibrationError
 from common.datasets.textlog import Bad
-from common.messages import Calibration, CompressedImage, LaserScan, Message, Odometry, PointCloud
+from common.messages import Calibration, Message
 from common.node import Node, Publisher
 from common.playback.calib import CalibrationServer
 from common.playback.timeline import Item, Recording, merge
 
-SENSOR_KINDS: tuple[type[Message], ...] = (CompressedImage, PointCloud, LaserScan, Odometry)
-QosChoice = Literal["auto", "sensor", "events"]
-Qos = Literal["sensor", "events"]
+QosChoice = Literal["auto", "sensor", "state", "events"]
 #: How many skipped entries the summary lists (all are counted).
 MAX_LISTED = 100
 #: What building an item may raise for bad input (anything else is a bug and propagates).
@@ -126,7 +124,7 @@ class Summary:
 class Sink(Protocol):
     """Where played messages go."""
 
-    def publish(self, key: str, kind: type[Message], payload: bytes, qos: Qos) -> None:
+    def publish(self, key: str, kind: type[Message], payload: bytes, qos: keys.QoS) -> None:
         ...
 
     def calibration(self, key: str, calib: Calibration) -> None:
@@ -141,7 +139,7 @@ class NodeSink:
         self._pubs: dict[str, Publisher[Any]] = {}
         self._calib: dict[str, CalibrationServer] = {}
 
-    def publish(self, key: str, kind: type[Message], payload: bytes, qos: Qos) -> None:
+    def publish(self, key: str, kind: type[Message], payload: bytes, qos: keys.QoS) -> None:
         pub = self._pubs.get(key)
         if pub is None:
             pub = self._pubs[key] = self.node.publisher(key, kind, qos=qos)
@@ -352,12 +350,12 @@ def _serve_calibration(sink: Sink, entry: Item, built: Message | bytes, robot: s
     sink.calibration(remap_key(entry.key, robot), calib)
 
 
-def _qos(options: PlayOptions, kind: type[Message], live: bool) -> Qos:
+def _qos(options: PlayOptions, kind: type[Message], live: bool) -> keys.QoS:
     if options.qos != "auto":
         return options.qos
-    if kind not in SENSOR_KINDS or (options.speed == 0 and not live):
+    if kind not in keys.SENSOR_QOS or (options.speed == 0 and not live):
         return "events"  # as fast as possible: let the network set the pace, drop nothing
-    return "sensor"
+    return keys.SENSOR_QOS[kind]
 
 
 def replay(recording: Recording, node: Node, options: PlayOptions | None = None) -> Summary:

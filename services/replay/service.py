@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Literal, TextIO
+from typing import Annotated, TextIO
 
 from pydantic import Field, field_validator
 from pydantic_settings import NoDecode
@@ -21,7 +21,7 @@ from common.datasets.calib import CalibrationError, load_calibration
 from common.datasets.images import JpegCache
 from common.keys import InvalidKey
 from common.node import Node
-from common.playback.player import PlayOptions, ReplayError, Summary, replay
+from common.playback.player import PlayOptions, QosChoice, ReplayError, Summary, replay
 from services.replay.sources import Names, is_mcap, open_recording, parse_map
 
 
@@ -36,8 +36,9 @@ class ReplaySettings(NodeSettings):
     start: float = Field(default=0.0, ge=0, description="skip the first S seconds of the recording")
     duration: float | None = Field(default=None, gt=0, description="play only S seconds (from --start)")
     skip_bad: bool = Field(default=False, description="skip bad input (listed at the end), do not stop")
-    qos: Literal["auto", "sensor", "events"] = Field(
-        default="auto", description="auto: sensor streams drop under congestion, except at --speed 0")
+    qos: QosChoice = Field(
+        default="auto",
+        description="auto: as the drivers publish (sensors drop under congestion), except at --speed 0")
     calib: Path | None = Field(default=None, description="serve this calibration instead of the recording's")
     camera: str = Field(default="front", description="camera name in the keys")
     lidar3d: str = Field(default="top", description="3D LiDAR name in the keys")

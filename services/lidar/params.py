@@ -106,6 +106,38 @@ class LidarParams(BaseModel):
     hang_gap: float = Field(
         default=0.25, gt=0, description="free height under a point that makes it hang, m"
     )
+    people_split: bool = Field(
+        default=True, description="split people standing together at the valleys of their tops (people.py)"
+    )
+    people_bin: float = Field(default=0.1, gt=0, description="slice of the top profile along a group, m")
+    people_smooth: int = Field(
+        default=2, ge=0,
+        description="gaps and spikes of the top profile narrower than this many slices are removed",
+    )
+    people_min_top: float = Field(
+        default=1.0, gt=0, description="each person's top reaches this high above the ground, m"
+    )
+    people_max_top: float = Field(default=2.2, gt=0, description="taller clusters are not split, m")
+    people_max_bottom: float = Field(
+        default=0.5, gt=0, description="a group's lowest point is at most this high above the ground, m"
+    )
+    people_min_length: float = Field(
+        default=0.7, gt=0, description="shorter clusters (and pieces) are not split, m"
+    )
+    people_max_length: float = Field(default=4.0, gt=0, description="longer clusters are not split, m")
+    people_max_piece: float = Field(
+        default=1.2, gt=0, description="a piece at most this long and a person's height is a person, m"
+    )
+    people_max_other: float = Field(
+        default=2.0, gt=0, description="a split is undone if any piece is longer than this, m"
+    )
+    people_min_dip: float = Field(
+        default=0.2, gt=0, description="both tops stand this high above the valley between them, m"
+    )
+    people_min_separation: float = Field(
+        default=0.4, gt=0, description="two tops at least this far apart along the group, m"
+    )
+    people_min_points: int = Field(default=10, ge=1, description="LiDAR points on each side of a cut")
     wall_band: float = Field(default=0.12, gt=0, description="half thickness of a wall's face, m")
     wall_min_length: float = Field(default=1.5, gt=0, description="shortest wall run, m")
     wall_max_gap: float = Field(default=1.0, gt=0, description="a gap this long ends a run, m")

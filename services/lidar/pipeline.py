@@ -7,7 +7,8 @@ Order (each stage timed into ``stage_ms``):
    merged to a ``voxel_size`` grid;
 2. ``normals``: per-point normals and slope (paper 004, eq. 1);
 3. ``planes``: ground (RANSAC with a normal constraint on the lowest points), ceiling;
-4. ``cluster``: obstacle points (above the ground, not level ground) → DBSCAN hierarchy;
+4. ``cluster``: obstacle points (above the ground, not level ground) → DBSCAN hierarchy,
+   people standing together split one per person (``people.py``);
 5. ``boxes``: per-cluster geometry and box centre, filtered by size and points (paper 002);
 6. ``grid``: traversability grid (paper 004);
 7. ``hazards``: low clearance, collapsed ceiling, holes, steep ground on the path ahead.
@@ -35,6 +36,7 @@ from services.lidar.cloud import (
 from services.lidar.cluster import cluster_points, compact
 from services.lidar.ground import PlaneFit, find_ceiling, find_ground
 from services.lidar.params import LidarParams
+from services.lidar.people import split_people
 from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, traversability
 from services.lidar.structure import column_means, fit_walls, hanging_points, near_walls, tall_points
 
@@ -160,6 +162,8 @@ def process(points: np.ndarray, params: LidarParams | None = None, *,
         if p.hang_split:
             labels[idx] = _split_hanging(obstacle_pts, heights[idx], obstacle_weights,
                                          labels[idx], p)
+        if p.people_split:
+            labels[idx] = split_people(obstacle_pts, heights[idx], obstacle_weights, labels[idx], p)
     with timer.stage("boxes"):
         clusters = describe_all(pts, vox.counts.astype(np.float64), labels, raw,
                                 labels[vox.inverse], heights, p)

@@ -1,0 +1,173 @@
+"""People standing together, clustered as one, split into one cluster each.
+
+DBSCAN at 0.8 m (paper 000) joins people who stand closer than that, and the ground-plan
+gap of ``cluster.py`` only separates those who leave a gap at every height: people side
+by side touch at the arms, shoulders or legs. On KITTI (``data/kitti/more``) 5 of 9
+pedestrians were lost that way, as one 1.4–2.5 m wide "cyclist" or "vehicle".
+
+What still tells them apart is their tops. Seen along the group (its principal axis in
+the ground plan), the highest return in each ``people_bin`` slice rises to a head or a
+shoulder per person and falls between two people; a car's roof, a box or a wall keeps
+its top along its length, rising once (hood, roof, trunk). This is the height-profile
+cue of human detection in 3D LiDAR (Navarro-Serment et al. 2010, "Pedestrian detection
+and tracking using three-dimensional LADAR data"; Yan et al. 2020, "Online learning for
+3D LiDAR-based human detection", whose cluster features include slice profiles), used
+here to cut a cluster rather than to score it: the cut goes through the deepest valley
+between two tops that each reach a person's height (``people_min_top``), are at least
+``people_min_separation`` apart and stand ``people_min_dip`` above the valley; each side
+is cut again the same way. A cut must leave ``people_min_points`` LiDAR points on both
+sides. Only clusters standing on the ground (lowest point within ``people_max_bottom``),
+no taller than a person (``people_max_top``) and between ``people_min_length`` and
+``people_max_length`` long are looked at; the pieces are then classified by
+:mod:`services.fusion.shapes` like any cluster.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.ndimage import grey_closing, grey_opening
+
+from services.lidar.params import LidarParams
+
+
+def _axis(xy: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Unit vector of the weighted principal axis of the ground-plan points."""
+    d = xy - np.average(xy, axis=0, weights=w)
+    cov = (d * w[:, None]).T @ d
+    vals, vecs = np.linalg.eigh(cov)
+    return vecs[:, int(np.argmax(vals))]
+
+
+def top_profile(along: np.ndarray, heights: np.ndarray, bin_size: float, smooth: int = 0) -> np.ndarray:
+    """Highest ``heights`` in each ``bin_size`` slice of ``along`` from its minimum (0 where
+    a slice has none); with ``smooth`` (slices), gaps and spikes narrower than that are
+    removed (a grey closing, then an opening): a missed row of returns is no valley
+    between two people, one high return (a mirror, a pole's tip) no person's top."""
+    k = ((along - along.min()) / bin_size).astype(np.intp)
+    out = np.zeros(int(k.max()) + 1)
+    np.maximum.at(out, k, heights)
+    if smooth > 1:
+        out = grey_opening(grey_closing(out, size=smooth, mode="nearest"), size=smooth, mode="nearest")
+    return out
+
+
+def best_cut(profile: np.ndarray, bin_size: float, *, min_top: float, min_dip: float,
+             min_separation: float) -> float | None:
+    """Where to cut the profile, in slices from its start, or None: through the middle of
+    the lowest run of slices between two tops, one reaching ``min_top`` (a person; the
+    other may be something beside them), both at least ``min_dip`` above it and at least
+    ``min_separation`` apart (the module docstring); the deepest such valley wins."""
+    n = len(profile)
+    if n < 3:
+        return None
+    left_max = np.maximum.accumulate(profile)
+    right_max = np.maximum.accumulate(profile[::-1])[::-1]
+    idx = np.arange(n)
+    # where the highest top so far lies, seen from each side
+    left_pos = np.maximum.accumulate(np.where(profile >= left_max, idx, 0))
+    right_pos = np.minimum.accumulate(np.where(profile >= right_max, idx, n - 1)[::-1])[::-1]
+    best, best_dip = None, min_dip
+    for s in range(1, n - 1):
+        lo, hi = left_max[s - 1], right_max[s + 1]
+        if max(lo, hi) < min_top:
+            continue
+        lp, rp = int(left_pos[s - 1]), int(right_pos[s + 1])
+        if (rp - lp) * bin_size < min_separation:
+            continue
+        valley = float(profile[lp:rp + 1].min())
+        dip = min(lo, hi) - valley
+        if profile[s] > valley or dip < best_dip or (best is not None and dip == best_dip):
+            continue
+        low = np.flatnonzero(profile[lp:rp + 1] <= valley) + lp
+        run = low[np.searchsorted(low, s):]
+        end = int(run[np.argmax(np.diff(np.r_[run, n + 1]) > 1)])  # the run's last slice
+        best, best_dip = (s + end + 1) / 2.0, dip
+    return best
+
+
+def split_cluster(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray,
+                  p: LidarParams) -> np.ndarray:
+    """Piece number (0…K-1) of each point of one cluster, cut at the valleys between its
+    people's tops (``best_cut``, again on each piece); all 0 where nothing is cut."""
+    out = np.zeros(len(xy), dtype=np.intp)
+    todo = [np.arange(len(xy))]
+    pieces = 0
+    while todo:
+        members = todo.pop()
+        cut = None
+        if weights[members].sum() >= 2 * p.people_min_points and len(members) >= 3:
+            u = _axis(xy[members], weights[members])
+            along = xy[members] @ u
+            if along.max() - along.min() >= p.people_min_length:
+                prof = top_profile(along, heights[members], p.people_bin, p.people_smooth)
+                s = best_cut(prof, p.people_bin, min_top=p.people_min_top, min_dip=p.people_min_dip,
+                             min_separation=p.people_min_separation)
+                if s is not None:
+                    left = (along - along.min()) < s * p.people_bin
+                    wl = weights[members][left].sum()
+                    wr = weights[members][~left].sum()
+                    if min(wl, wr) >= p.people_min_points:
+                        cut = left
+        if cut is None:
+            out[members] = pieces
+            pieces += 1
+        else:
+            todo += [members[~cut], members[cut]]
+    return out
+
+
+def _all_people(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray, piece: np.ndarray,
+                k: int, p: LidarParams) -> bool:
+    """Whether the pieces are people (and maybe something small beside them): at least two
+    reach ``people_min_top`` within ``people_max_piece`` of length, and none is longer than
+    ``people_max_other`` (shorter than any car: a car's or a hedge's pieces are kept whole)."""
+    people = 0
+    for i in range(k):
+        m = piece == i
+        length = 0.0
+        if m.sum() >= 2:
+            along = xy[m] @ _axis(xy[m], weights[m])
+            length = float(along.max() - along.min())
+        if length > p.people_max_other:
+            return False
+        people += bool(heights[m].max() >= p.people_min_top and length <= p.people_max_piece)
+    return people >= 2
+
+
+def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labels: np.ndarray,
+                 p: LidarParams) -> np.ndarray:
+    """Cluster ``labels`` (-1 noise) with every group of people split into one cluster per
+    person (module docstring); ``heights`` above the ground, ``weights`` LiDAR points per
+    voxel. Labels stay 0…K-1, the pieces numbered after the clusters."""
+    keep = labels >= 0
+    if not keep.any():
+        return labels
+    n = int(labels.max()) + 1
+    lab = labels[keep]
+    top = np.full(n, -np.inf)
+    bottom = np.full(n, np.inf)
+    np.maximum.at(top, lab, heights[keep])
+    np.minimum.at(bottom, lab, heights[keep])
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    for k in range(2):
+        np.minimum.at(lo[:, k], lab, xyz[keep, k])
+        np.maximum.at(hi[:, k], lab, xyz[keep, k])
+    diag = np.hypot(*(hi - lo).T)
+    cand = np.flatnonzero((top >= p.people_min_top) & (top <= p.people_max_top)
+                          & (bottom <= p.people_max_bottom) & (diag >= p.people_min_length)
+                          & (diag <= p.people_max_length * np.sqrt(2.0)))
+    out = labels.copy()
+    nxt = n
+    for c in cand:
+        members = np.flatnonzero(labels == c)
+        along = xyz[members, :2] @ _axis(xyz[members, :2], weights[members])
+        if along.max() - along.min() > p.people_max_length:
+            continue
+        piece = split_cluster(xyz[members, :2], heights[members], weights[members], p)
+        k = int(piece.max()) + 1
+        if k < 2 or not _all_people(xyz[members, :2], heights[members], weights[members], piece, k, p):
+            continue
+        out[members[piece > 0]] = nxt + piece[piece > 0] - 1
+        nxt += k - 1
+    return out

@@ -376,6 +376,11 @@ class Cluster(Model):
         description="highest return above the ground in equal slices along the oriented box's length "
                     "(ordered in the obb_yaw direction); 0 where a slice has none; empty if not computed",
     )
+    occluded_below: bool = Field(
+        default=False,
+        description="something nearer hides its lower part (a person behind a car): "
+                    "its bottom is no overhang",
+    )
 
 
 HazardKind = Literal["low_clearance", "collapsed_ceiling", "hole", "steep_slope"]

@@ -7,7 +7,7 @@ import numpy as np
 from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all
 from services.lidar.params import LidarParams
-from services.lidar.people import best_cut, split_cluster, split_people
+from services.lidar.people import best_cut, split_bridges, split_cluster, split_people
 from services.lidar.pipeline import process
 from tests.lidar_scenes import Box, Scene, scan
 
@@ -96,3 +96,43 @@ def test_pipeline_two_people_side_by_side_become_two_persons() -> None:
     assert len(whole) == 1
     assert len(split) == 2
     assert [s.label for s in classify_all(split, fp)] == ["person", "person"]
+
+
+def test_person_joined_to_a_wall_by_low_returns_is_cut_free() -> None:
+    """A 7 m wall (2 m high) and a person 0.6 m in front of it, linked by a carpet of returns
+    0.15 m high (kerb, grass): one cluster, too long for one object; above 0.3 m they part."""
+    step = 0.1
+    wall = np.array([(12.0, y, z) for y in np.arange(-3.5, 3.5, step) for z in np.arange(0.1, 2.0, step)])
+    carpet = np.array([(x, y, 0.15) for x in np.arange(10.8, 12.0, step) for y in np.arange(-1.0, 1.0, step)])
+    person = person_points(11.2, 0.0, step=step)
+    xyz = np.concatenate([wall, carpet, person])
+    labels = np.zeros(len(xyz), dtype=np.intp)
+    out = split_bridges(xyz, xyz[:, 2], np.ones(len(xyz)), labels, P)
+    body = out[len(wall) + len(carpet):]
+    assert len(set(body)) == 1 and body[0] >= 0
+    assert not (out[:len(wall)] == body[0]).any()
+    # a cluster of one object's size is left as it is
+    small = np.concatenate([carpet, person])
+    assert (split_bridges(small, small[:, 2], np.ones(len(small)), np.zeros(len(small), dtype=np.intp), P)
+            == 0).all()
+
+
+def test_a_person_behind_a_car_is_occluded_and_a_hanging_lamp_is_not() -> None:
+    """Ray-cast: a 1.5 m high box (a car) 6 m ahead hides a person's legs 3 m behind it; the
+    cluster of head and shoulders floats, but is a person, not an overhang. A lamp with free
+    sight lines under it stays overhead structure."""
+    # seen at 45° (two faces of each box, as of a body): the car 6 m, the person 10 m away
+    car = Box((3.7, 3.7, -0.5), (5.2, 5.2, 0.5))
+    person = [Box((6.9, 6.9, -0.5), (7.25, 7.25, 0.95)), Box((7.0, 7.0, 0.95), (7.15, 7.15, 1.25))]
+    lamp = Box((4.0, -4.4, 1.1), (4.4, -4.0, 1.4))
+    pts = scan(Scene(floor_z=-0.5, boxes=[car, *person, lamp]), rings=64, fov_deg=(-30.0, 15.0),
+               azimuths=2048)
+    clusters = process(pts, P).clusters
+    fp = FusionParams()
+    shapes = {(round(c.centroid[0]), round(c.centroid[1])): (c, s)
+              for c, s in zip(clusters, classify_all(clusters, fp), strict=True)}
+    head, shape = shapes[(7, 7)]
+    assert head.occluded_below and head.height - head.obb_size[2] > fp.overhead_min_bottom
+    assert shape.label == "person"
+    lamp_c, lamp_shape = shapes[(4, -4)]
+    assert not lamp_c.occluded_below and lamp_shape.label == "structure"

@@ -11,7 +11,9 @@ classify as ``unknown``.
 Walls reach the ceiling or run long: those are ``structure`` (taller than
 ``structure_min_height`` or longer than ``structure_min_length``), never an obstacle or a
 person; so is what hangs overhead (nothing within ``overhead_min_bottom`` of the ground:
-a ceiling's ring of returns, a beam; low clearance is the hazard stage's business) and
+a ceiling's ring of returns, a beam; low clearance is the hazard stage's business; not
+a person-sized cluster the LiDAR sees only the top of behind something nearer,
+:attr:`Cluster.occluded_below`) and
 a vertical edge (thin both ways, ``edge_min_extent`` tall: a jamb, a wall's end); so
 are flat clusters (thinner than ``min_thickness``) that line up into a long wall
 (:func:`wall_pieces`). Any other flat cluster (a panel, a box seen face-on) is an obstacle,
@@ -161,6 +163,11 @@ def classify_all(clusters: Sequence[Cluster], params: FusionParams,
     flat = w < params.min_thickness
     extent = np.array([c.obb_size[2] for c in clusters], dtype=np.float64)
     bottom = h - extent
+    # a person-sized cluster whose lower part something nearer hides does not hang: it
+    # stands behind that (a person behind a car); anything else seen floating stays structure
+    hidden = np.array([c.occluded_below for c in clusters], dtype=bool)
+    standing = (np.array(labels)[best] == "person") & (scores[np.arange(len(best)), best] >= MIN_FIT)
+    bottom[hidden & standing] = 0.0
     # a vertical line of returns, thin both ways: the edge of a wall, a jamb, a pipe
     edge = (l < 2 * params.min_thickness) & flat & (extent >= params.edge_min_extent)
     wall = wall_pieces(clusters, flat, params.structure_min_length)

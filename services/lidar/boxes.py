@@ -178,6 +178,7 @@ def describe_all(
     raw_labels: np.ndarray,
     heights: np.ndarray,
     params: LidarParams,
+    occluded: np.ndarray | None = None,
 ) -> list[Cluster]:
     """Describe every cluster and keep those passing the filters of paper 002.
 
@@ -186,7 +187,7 @@ def describe_all(
     real return); ``heights`` the voxels' heights above the ground. Filters: LiDAR points
     within ``cluster_min_points…cluster_max_points``, oriented length up to
     ``cluster_max_length``, height up to ``cluster_max_height``, closest return within
-    ``cluster_max_range``.
+    ``cluster_max_range``. ``occluded`` (per label) sets :attr:`Cluster.occluded_below`.
     """
     p = params
     labelled = labels >= 0
@@ -245,6 +246,9 @@ def describe_all(
     passed = (a_hi - a_lo <= p.cluster_max_length) & (height <= p.cluster_max_height)
     passed &= rng <= p.cluster_max_range
     k = np.flatnonzero(passed)
+    hidden = np.zeros(len(k), dtype=bool)
+    if occluded is not None:
+        hidden = occluded[g.label[k]]
     # every field as one row of floats per cluster: one tolist() instead of a float() each
     rows = np.column_stack([
         np.round(count[k]), centroid[k], centre_xy[k], (r_lo[k, 2] + r_hi[k, 2]) / 2.0,
@@ -256,6 +260,7 @@ def describe_all(
         Cluster(id=n, n_points=int(r[0]), centroid=tuple(r[1:4]), center=tuple(r[4:7]),
                 aabb_min=tuple(r[7:10]), aabb_max=tuple(r[10:13]), obb_center=tuple(r[13:16]),
                 obb_size=tuple(r[16:19]), obb_yaw=r[19], height=r[20],
-                closest_point=tuple(r[21:24]), range=r[24], height_profile=tuple(r[25:]))
+                closest_point=tuple(r[21:24]), range=r[24], height_profile=tuple(r[25:]),
+                occluded_below=bool(hidden[n]))
         for n, r in enumerate(rows)
     ]

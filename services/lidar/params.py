@@ -106,6 +106,19 @@ class LidarParams(BaseModel):
     hang_gap: float = Field(
         default=0.25, gt=0, description="free height under a point that makes it hang, m"
     )
+    bridge_height: float = Field(
+        default=0.3, ge=0,
+        description="clusters too big for one object are re-clustered above this height "
+                    "(people.py; 0: off), m",
+    )
+    occluder_min_bottom: float = Field(
+        default=0.5, gt=0, description="clusters whose lowest point is this high are checked for occlusion, m"
+    )
+    occluder_margin: float = Field(default=0.3, gt=0, description="an occluder is this much nearer, m")
+    occluder_rings: float = Field(
+        default=1.5, gt=0, description="an occluder lies within this many ring spacings under the cluster"
+    )
+    occluder_min_points: int = Field(default=3, ge=1, description="points that make a cluster occluded")
     people_split: bool = Field(
         default=True, description="split people standing together at the valleys of their tops (people.py)"
     )
@@ -130,6 +143,9 @@ class LidarParams(BaseModel):
     )
     people_max_other: float = Field(
         default=2.0, gt=0, description="a split is undone if any piece is longer than this, m"
+    )
+    people_min_people: int = Field(
+        default=2, ge=1, description="a split is kept if this many pieces are person-sized"
     )
     people_min_dip: float = Field(
         default=0.2, gt=0, description="both tops stand this high above the valley between them, m"

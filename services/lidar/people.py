@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.ndimage import grey_closing, grey_opening
+from scipy.spatial import cKDTree
 
+from services.lidar.cluster import _too_big, compact, dbscan
 from services.lidar.params import LidarParams
 
 
@@ -85,10 +87,31 @@ def best_cut(profile: np.ndarray, bin_size: float, *, min_top: float, min_dip: f
     return best
 
 
+def _low_tails(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray, p: LidarParams) -> np.ndarray:
+    """Mask of a piece's low, sparse ends: slices from either end along its axis that stay
+    below ``people_max_bottom`` and hold fewer than ``people_min_points`` together (clutter
+    on the ground beside a person, left to it by the cut)."""
+    out = np.zeros(len(xy), dtype=bool)
+    if len(xy) < 3:
+        return out
+    along = xy @ _axis(xy, weights)
+    k = ((along - along.min()) / p.people_bin).astype(np.intp)
+    top = np.zeros(int(k.max()) + 1)
+    np.maximum.at(top, k, heights)
+    w = np.bincount(k, weights, len(top))
+    for order in (np.arange(len(top)), np.arange(len(top))[::-1]):
+        low = np.cumprod(top[order] < p.people_max_bottom).astype(bool)
+        tail = order[low & (np.cumsum(w[order]) < p.people_min_points)]
+        out |= np.isin(k, tail)
+    return out if not out.all() else np.zeros(len(xy), dtype=bool)
+
+
 def split_cluster(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray,
                   p: LidarParams) -> np.ndarray:
     """Piece number (0…K-1) of each point of one cluster, cut at the valleys between its
-    people's tops (``best_cut``, again on each piece); all 0 where nothing is cut."""
+    people's tops (``best_cut``, again on each piece); all 0 where nothing is cut. Where a
+    cut leaves fewer than ``people_min_points`` on one side, those points are strays
+    (-1: a few returns of clutter beside a person would make them look 1.7 m long)."""
     out = np.zeros(len(xy), dtype=np.intp)
     todo = [np.arange(len(xy))]
     pieces = 0
@@ -108,8 +131,14 @@ def split_cluster(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray,
                     wr = weights[members][~left].sum()
                     if min(wl, wr) >= p.people_min_points:
                         cut = left
+                    else:  # too few to be anything: strays across a valley, off the piece
+                        small = left if wl < wr else ~left
+                        out[members[small]] = -1
+                        todo.append(members[~small])
+                        continue
         if cut is None:
             out[members] = pieces
+            out[members[_low_tails(xy[members], heights[members], weights[members], p)]] = -1
             pieces += 1
         else:
             todo += [members[~cut], members[cut]]
@@ -124,6 +153,8 @@ def _all_people(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray, piece:
     people = 0
     for i in range(k):
         m = piece == i
+        if not m.any():
+            continue
         length = 0.0
         if m.sum() >= 2:
             along = xy[m] @ _axis(xy[m], weights[m])
@@ -131,14 +162,15 @@ def _all_people(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray, piece:
         if length > p.people_max_other:
             return False
         people += bool(heights[m].max() >= p.people_min_top and length <= p.people_max_piece)
-    return people >= 2
+    return people >= p.people_min_people
 
 
 def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labels: np.ndarray,
                  p: LidarParams) -> np.ndarray:
     """Cluster ``labels`` (-1 noise) with every group of people split into one cluster per
     person (module docstring); ``heights`` above the ground, ``weights`` LiDAR points per
-    voxel. Labels stay 0…K-1, the pieces numbered after the clusters."""
+    voxel. Labels stay 0…K-1 (``compact``), the pieces after the clusters; a split's strays
+    become noise."""
     keep = labels >= 0
     if not keep.any():
         return labels
@@ -169,5 +201,86 @@ def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labe
         if k < 2 or not _all_people(xyz[members, :2], heights[members], weights[members], piece, k, p):
             continue
         out[members[piece > 0]] = nxt + piece[piece > 0] - 1
+        out[members[piece < 0]] = -1
         nxt += k - 1
+    return compact(out)
+
+
+def split_bridges(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labels: np.ndarray,
+                  p: LidarParams) -> np.ndarray:
+    """Clusters still too big for one object (longer than ``split_max_length`` or wider than
+    ``split_max_width`` after the DBSCAN hierarchy), re-clustered without their returns
+    lower than ``bridge_height``: on a kerb, grass or rubble, low returns link a person to
+    the wall or the hedge behind them at any radius, and the parts above them do not
+    touch. The low returns then join the nearest part within ``cluster_voxel``; the rest
+    are clustered among themselves (DBSCAN, ``eps``). Labels stay 0…K-1."""
+    keep = labels >= 0
+    if not keep.any() or p.bridge_height <= 0:
+        return labels
+    n = int(labels.max()) + 1
+    big = np.flatnonzero(_too_big(xyz[:, :2], labels, n, p.split_max_length, p.split_max_width))
+    out = labels.copy()
+    nxt = n
+    for c in big:
+        members = np.flatnonzero(labels == c)
+        high = heights[members] >= p.bridge_height
+        if high.sum() < 2:
+            continue
+        hi_idx = members[high]
+        sub = dbscan(xyz[hi_idx], p.eps, p.min_samples, weights[hi_idx])
+        if sub.max() < 1:
+            continue
+        piece = np.full(len(members), -1, dtype=np.intp)
+        piece[high] = sub
+        low = np.flatnonzero(~high)
+        if len(low):
+            labelled = np.flatnonzero(piece >= 0)
+            dist, near = cKDTree(xyz[members[labelled]]).query(xyz[members[low]])
+            close = dist <= p.cluster_voxel
+            piece[low[close]] = piece[labelled[near[close]]]
+            rest = low[~close]
+            if len(rest):
+                lone = dbscan(xyz[members[rest]], p.eps, p.min_samples, weights[members[rest]])
+                piece[rest] = np.where(lone >= 0, lone + int(piece.max()) + 1, -1)
+        out[members] = np.where(piece > 0, nxt + piece - 1, np.where(piece == 0, c, -1))
+        nxt += max(int(piece.max()), 0)
+    return compact(out)
+
+
+def occluded_below(xyz: np.ndarray, heights: np.ndarray, labels: np.ndarray, solid: np.ndarray,
+                   p: LidarParams) -> np.ndarray:
+    """Per label: whether the cluster's lower part is hidden from the sensor (at the origin):
+    among the ``solid`` points (above the ground) nearer by ``occluder_margin`` and within
+    its azimuths, at least ``occluder_min_points`` lie at elevations from its lowest
+    return's down to ``occluder_rings`` ring spacings (``vertical_resolution_deg``) below
+    it. A person behind a car or a table shows only the head and shoulders: a cluster
+    that seems to float, but whose bottom is where the nearer object's shadow ends; a
+    ceiling's ring, a beam or a lamp have free sight lines under them. Only clusters whose
+    lowest point is ``occluder_min_bottom`` above the ground are looked at."""
+    n = int(labels.max()) + 1 if (labels >= 0).any() else 0
+    out = np.zeros(n, dtype=bool)
+    keep = labels >= 0
+    if n == 0:
+        return out
+    bottom = np.full(n, np.inf)
+    np.minimum.at(bottom, labels[keep], heights[keep])
+    cand = np.flatnonzero(bottom >= p.occluder_min_bottom)
+    if not len(cand):
+        return out
+    rho = np.hypot(xyz[:, 0], xyz[:, 1])
+    az = np.arctan2(xyz[:, 1], xyz[:, 0])
+    elev = np.arctan2(xyz[:, 2], rho)
+    window = np.radians(p.occluder_rings * p.vertical_resolution_deg)
+    occ = np.flatnonzero(solid)
+    for c in cand:
+        m = np.flatnonzero(labels == c)
+        mid = np.arctan2(np.sin(az[m]).mean(), np.cos(az[m]).mean())
+        rel = np.angle(np.exp(1j * (az[m] - mid)))
+        lo_az, hi_az = rel.min(), rel.max()
+        low = float(elev[m].min())
+        o = occ[labels[occ] != c]
+        orel = np.angle(np.exp(1j * (az[o] - mid)))
+        hidden = ((rho[o] < rho[m].min() - p.occluder_margin) & (orel >= lo_az) & (orel <= hi_az)
+                  & (elev[o] <= low) & (elev[o] >= low - window))
+        out[c] = int(hidden.sum()) >= p.occluder_min_points
     return out

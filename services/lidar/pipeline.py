@@ -36,7 +36,7 @@ from services.lidar.cloud import (
 from services.lidar.cluster import cluster_points, compact
 from services.lidar.ground import PlaneFit, find_ceiling, find_ground
 from services.lidar.params import LidarParams
-from services.lidar.people import split_people
+from services.lidar.people import occluded_below, split_bridges, split_people
 from services.lidar.slope import GridSpec, classify, point_normals, slope_deg, traversability
 from services.lidar.structure import column_means, fit_walls, hanging_points, near_walls, tall_points
 
@@ -162,11 +162,13 @@ def process(points: np.ndarray, params: LidarParams | None = None, *,
         if p.hang_split:
             labels[idx] = _split_hanging(obstacle_pts, heights[idx], obstacle_weights,
                                          labels[idx], p)
+        labels[idx] = split_bridges(obstacle_pts, heights[idx], obstacle_weights, labels[idx], p)
         if p.people_split:
             labels[idx] = split_people(obstacle_pts, heights[idx], obstacle_weights, labels[idx], p)
     with timer.stage("boxes"):
+        hidden = occluded_below(pts, heights, labels, ~ground_like, p)
         clusters = describe_all(pts, vox.counts.astype(np.float64), labels, raw,
-                                labels[vox.inverse], heights, p)
+                                labels[vox.inverse], heights, p, hidden)
     with timer.stage("grid"):
         classes = classify(
             pts, heights, ground_like, steepness, spec, obstacle_height=p.obstacle_height,

@@ -64,3 +64,15 @@ def test_scanned_locker_is_an_obstacle_and_lying_people_are_people(
     assert min(s.confidence for s in shapes[1:]) >= p.victim_min_confidence
     # what the profile adds: by its size the locker is a person lying on the side
     assert classify(locker.model_copy(update={"height_profile": ()}), p).label == "person_lying"
+
+
+def test_a_lying_shape_far_away_or_as_thin_as_a_kerb_is_no_body() -> None:
+    """Beyond ``lying_max_range`` a 2° LiDAR puts at most one ring on a body on the floor, and
+    a body is wider than ``lying_min_width``: both are kerbs, low walls, hedges' feet there."""
+    p = FusionParams()
+    near = cluster(4.0, 0.0, size=(1.7, 0.4, 0.3), profile=SIDE)
+    assert classify(near, p).label == "person_lying"
+    far = cluster(p.lying_max_range + 3.0, 0.0, size=(1.7, 0.4, 0.3), profile=SIDE)
+    assert classify(far, p).label != "person_lying"
+    kerb = cluster(4.0, 0.0, size=(1.7, 0.1, 0.3), profile=SIDE)
+    assert classify(kerb, p).label != "person_lying"

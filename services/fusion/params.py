@@ -66,6 +66,13 @@ class FusionParams(BaseModel):
     lying_min_length: float = Field(default=1.0, gt=0, description="lying person, m")
     lying_max_length: float = Field(default=2.3, gt=0, description="lying person, m")
     lying_max_width: float = Field(default=1.0, gt=0, description="lying person, m")
+    lying_min_width: float = Field(
+        default=0.15, ge=0,
+        description="lying person: narrower clusters are a kerb's or a wall's foot, not a body, m")
+    lying_max_range: float = Field(
+        default=10.0, gt=0,
+        description="lying person: farther clusters are no body: a 2° LiDAR's rings lie 0.35 m apart "
+                    "there, a body on its side's height, so at most one ring crosses it, m")
     min_points: int = Field(default=10, ge=1, description="fewer points: too sparse to classify")
     victim_min_confidence: float = Field(
         default=0.5, ge=0, le=1, description="LiDAR-only clusters this person-like are possible victims"

@@ -155,17 +155,20 @@ def classify_all(clusters: Sequence[Cluster], params: FusionParams,
         np.max([_soft(h, r.height) * _soft(l, r.length) * _soft(w, r.width) for r in table[k]], axis=0)
         for k in labels
     ], axis=1)
+    extent = np.array([c.obb_size[2] for c in clusters], dtype=np.float64)
     if "person_lying" in labels:  # a flat-topped box is no body lying on its side
-        scores[:, labels.index("person_lying")] *= 1.0 - box_likeness(profiles(clusters))
+        k = labels.index("person_lying")
+        scores[:, k] *= 1.0 - box_likeness(profiles(clusters))
+        far = np.array([c.range for c in clusters], dtype=np.float64) > params.lying_max_range
+        scores[(w < params.lying_min_width) | far, k] = 0.0
+    hidden = np.array([c.occluded_below for c in clusters], dtype=bool)
+    bottom = h - extent
     best = scores.argmax(axis=1)
     points = np.array([c.n_points for c in clusters], dtype=np.float64)
     support = np.minimum(1.0, points / (3.0 * params.min_points))
     flat = w < params.min_thickness
-    extent = np.array([c.obb_size[2] for c in clusters], dtype=np.float64)
-    bottom = h - extent
     # a person-sized cluster whose lower part something nearer hides does not hang: it
     # stands behind that (a person behind a car); anything else seen floating stays structure
-    hidden = np.array([c.occluded_below for c in clusters], dtype=bool)
     standing = (np.array(labels)[best] == "person") & (scores[np.arange(len(best)), best] >= MIN_FIT)
     bottom[hidden & standing] = 0.0
     # a vertical line of returns, thin both ways: the edge of a wall, a jamb, a pipe

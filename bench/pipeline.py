@@ -101,13 +101,13 @@ def live_vs_offline(root: Path, capture: Capture, config: Path | None) -> dict[s
 
     if not (root / "label_2").is_dir():
         return None
-    from services.vision.detector import Detector
-    from services.vision.models import model_path
+    from services.vision.persons import build
 
     vision = VisionSettings.load(["--config", str(config)] if config else [], service="vision")
-    detector = Detector(vision.model or model_path(), vision.params.detector_config())
+    detector = build(vision.params, vision.model)  # the service's detectors, crops included
     crit = Criteria()
-    offline = overall(evaluate(frame_inputs(root, detector.detect, crit), criteria=crit)["camera+lidar"])
+    offline = overall(evaluate(frame_inputs(root, detector, crit, vision=vision.params),
+                               criteria=crit)["camera+lidar"])
     published = capture.published()
     live = overall(live_scores(root, published, crit))
     off_acc = offline.hits / offline.n if offline.n else None

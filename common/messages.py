@@ -313,6 +313,8 @@ class Detection(Model):
     role: Role
     score: float = Field(ge=0, le=1)
     box: Box2D
+    origin: Literal["frame", "crop"] = Field(
+        default="frame", description="found on the whole frame (tiles included) or on a LiDAR-guided crop")
 
 
 class Detections(Message):
@@ -324,6 +326,9 @@ class Detections(Message):
     quality: ImageQuality
     model: str = ""
     inference_ms: float = Field(default=0.0, ge=0)
+    crops: list[Box2D] = Field(
+        default_factory=list, max_length=256,
+        description="image windows detected again around person-sized LiDAR clusters (x1, y1, x2, y2)")
 
 
 class FloorObstacle(Model):

@@ -72,6 +72,7 @@ from evaluation.score3d import (
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
 from services.lidar.pipeline import LidarResult
+from services.vision.params import VisionParams
 
 MODALITIES = ("camera", "lidar", "camera+lidar")
 #: A bicycle or motorbike box alone is a vehicle without its rider, no person: the person box
@@ -137,10 +138,15 @@ class FrameInputs:
 
 
 def frame_inputs(root: Path, detect: Any, criteria: Criteria,
-                 explain: bool = False) -> Iterable[FrameInputs]:
-    """Run the LiDAR pipeline and the detector on each labelled frame."""
+                 explain: bool = False, vision: VisionParams | None = None) -> Iterable[FrameInputs]:
+    """Run the LiDAR pipeline and the detector on each labelled frame. ``detect`` is a
+    :class:`services.vision.persons.Detectors` (its LiDAR-guided crops run as the vision
+    service runs them, :func:`services.vision.pipeline.guided_crops`, with ``vision``'s
+    parameters) or a plain ``detect(image)``."""
     from services.lidar.params import LidarParams
     from services.lidar.pipeline import process, to_messages
+    from services.vision.persons import Detectors
+    from services.vision.pipeline import guided_crops
     from services.vision.quality import assess
 
     lidar_params = LidarParams()
@@ -153,9 +159,14 @@ def frame_inputs(root: Path, detect: Any, criteria: Criteria,
         clusters, _ = to_messages(result, header, lidar_params)
         image = frame.image()
         h, w = image.shape[:2]
-        dets = Detections(header=header, image_width=w, image_height=h, detections=detect(image),
-                          quality=assess(image))
         truth = frame_truth(frame, points, criteria)
+        if isinstance(detect, Detectors):
+            found, crops = guided_crops(detect, vision or VisionParams(), image, detect.detect(image),
+                                        clusters, truth.calib)
+        else:
+            found, crops = detect(image), []
+        dets = Detections(header=header, image_width=w, image_height=h, detections=found,
+                          quality=assess(image), crops=crops)
         yield FrameInputs(frame, truth.calib, clusters, dets, truth, points, result)
 
 
@@ -262,7 +273,6 @@ def report(scores: dict[str, dict[str, ClassScore]], explain: bool = False) -> d
 def main(argv: list[str] | None = None) -> int:
     """``sarbot eval fusion DIR... [--json] [--explain]``."""
     from services.vision.models import ModelError
-    from services.vision.params import VisionParams
     from services.vision.persons import build
 
     parser = argparse.ArgumentParser(prog="sarbot eval fusion", description=__doc__.splitlines()[0])
@@ -275,13 +285,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
     parser.add_argument("--person-model", action="store_true",
                         help="persons from the person model (services/vision/persons.py)")
+    parser.add_argument("--no-crops", action="store_true",
+                        help="no LiDAR-guided crops (services/vision/crops.py)")
     args = parser.parse_args(argv)
     crit = Criteria()
     per_folder: dict[str, dict[str, dict[str, ClassScore]]] = {}
     try:
-        detector = build(VisionParams(threads=args.threads, person_model=args.person_model), args.model)
+        vparams = VisionParams(threads=args.threads, person_model=args.person_model,
+                               crops=not args.no_crops)
+        detector = build(vparams, args.model)
         for d in args.dirs:
-            per_folder[str(d)] = evaluate(frame_inputs(d, detector.detect, crit, args.explain),
+            per_folder[str(d)] = evaluate(frame_inputs(d, detector, crit, args.explain, vparams),
                                           criteria=crit, explain=args.explain)
     except (ModelError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)

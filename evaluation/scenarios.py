@@ -55,6 +55,7 @@ from services.fusion.core import Fusion
 from services.fusion.openings import Beams, door_state, prepare, wall_gaps
 from services.fusion.params import FusionParams
 from services.fusion.scan2d import locate_box, scan_objects
+from services.vision.params import VisionParams
 
 MODALITIES = ("camera", "2D LiDAR", "camera+2D LiDAR", "3D LiDAR", "camera+3D LiDAR")
 CATEGORIES = ("obstacle", "person")
@@ -286,20 +287,20 @@ class ScenarioRun:
 
 
 def run(name: str, stride: int, max_frames: int | None, params: FusionParams, criteria: Criteria,
-        detector: Any, indices: Sequence[int] | None = None) -> dict[str, Any]:
+        detector: Any, indices: Sequence[int] | None = None,
+        vision_params: VisionParams | None = None) -> dict[str, Any]:
     """Render scenario ``name`` and score every ``stride``-th frame (at most ``max_frames``),
-    or the frames ``indices``."""
+    or the frames ``indices``; the vision stage with ``vision_params`` (default: its defaults)."""
     from services.lidar.params import LidarParams
     from services.lidar.pipeline import process, to_messages
     from services.sim.render import Simulator
     from services.sim.scene import scenario
-    from services.vision.params import VisionParams
     from services.vision.pipeline import Vision
 
     scene = scenario(name)
     sim = Simulator(scene)
     calib = sim.calibration()
-    vision = Vision(VisionParams(), detector)
+    vision = Vision(vision_params or VisionParams(), detector)
     vision.calibration = calib
     lidar_params = LidarParams()
     jambs = {d.id: d.jambs for d in sim.ground_truth().doors}
@@ -310,6 +311,7 @@ def run(name: str, stride: int, max_frames: int | None, params: FusionParams, cr
         frame = sim.frame(i)
         scan = process(frame.points.points, lidar_params)
         clusters, _ = to_messages(scan, frame.points.header, lidar_params)
+        vision.clusters.add(clusters)  # what guides the crops (the floor keeps its image-only plane here)
         out = vision.process(frame.image, i)
         runner.step(frame, clusters, out.detections, out.floor)
     return {"variant": scene.variant, "scene": scene.name, **runner.result()}
@@ -357,7 +359,6 @@ def main(argv: list[str] | None = None) -> int:
     """``sarbot eval scenarios [--json] [--stride N] [--frames N] [--only NAME ...]``."""
     from services.sim.scene import SCENARIOS
     from services.vision.models import ModelError
-    from services.vision.params import VisionParams
     from services.vision.persons import build
 
     parser = argparse.ArgumentParser(prog="sarbot eval scenarios", description=__doc__.splitlines()[0])
@@ -365,16 +366,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--stride", type=int, default=4, help="score every N-th frame (default 4)")
     parser.add_argument("--frames", type=int, default=None, help="at most N frames per scenario")
     parser.add_argument("--only", nargs="*", default=None, choices=list(SCENARIOS), help="these scenarios")
+    parser.add_argument("--no-crops", action="store_true",
+                        help="no LiDAR-guided crops (services/vision/crops.py)")
     args = parser.parse_args(argv)
     if args.stride < 1:
         parser.error("--stride must be ≥ 1")
+    vparams = VisionParams(crops=not args.no_crops)
     try:
-        detector = build(VisionParams())
+        detector = build(vparams)
     except ModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     crit, params = Criteria(), FusionParams()
-    results = {name: run(name, args.stride, args.frames, params, crit, detector)
+    results = {name: run(name, args.stride, args.frames, params, crit, detector, vision_params=vparams)
                for name in track(list(args.only or SCENARIOS), "sarbot eval scenarios: scenarios")}
     out = {"scenarios": results, "targets": summary(results),
            "criteria": {k: v for k, v in vars(crit).items() if not math.isnan(v)}}

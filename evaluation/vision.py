@@ -28,7 +28,7 @@ import numpy as np
 from common.datasets import DatasetError
 from common.datasets.kitti import KittiLabel, iter_object_frames
 from common.geometry import iou_matrix
-from common.messages import Detection
+from common.messages import Calibration, Clusters, Detection
 from common.progress import track
 from evaluation.kitti import GT_TYPES, counts, coverage_matrix, split_labels
 from evaluation.score3d import folders_json, short
@@ -171,26 +171,41 @@ def score_frame(
 
 
 def evaluate(
-    frames: Iterable[tuple[str, np.ndarray, Sequence[KittiLabel], np.ndarray | None]],
+    frames: Iterable[tuple[Any, ...]],
     detect: object, iou: float = 0.5, min_height: float = 25.0, max_occlusion: int = 1,
     explain: bool = False,
 ) -> dict[str, ClassScore]:
-    """Score ``detect(image) -> list[Detection]`` over (name, BGR image, labels, P) frames."""
+    """Score ``detect(image, *more) -> list[Detection]`` over (name, BGR image, labels, P,
+    *more) frames (``more``: what guides the detector, :func:`kitti_frames`)."""
     scores = {cls: ClassScore() for cls in GT_TYPES}
     assert callable(detect)
-    for name, image, labels, P in frames:
-        detections = detect(image)
+    for name, image, labels, P, *more in frames:
+        detections = detect(image, *more)
         for cls, score in scores.items():
             score_frame(detections, labels, score, cls, name, iou, min_height, max_occlusion, P,
                         explain)
     return scores
 
 
-def kitti_frames(root: Path) -> Iterable[tuple[str, np.ndarray, Sequence[KittiLabel], np.ndarray]]:
-    """(name, image, labels, camera projection P) of every labelled frame of a KITTI object folder."""
-    for frame in track(list(iter_object_frames(root)), "sarbot eval vision: frames"):
-        if frame.label_path is not None:
-            yield frame.name, frame.image(), frame.labels(), frame.calibration().P
+def kitti_frames(root: Path, lidar: bool = False) -> Iterable[tuple[Any, ...]]:
+    """(name, image, labels, camera projection P) of every labelled frame of a KITTI object
+    folder; with ``lidar`` also the frame's Clusters (the LiDAR pipeline on its scan) and its
+    Calibration, which guide the crops."""
+    from common.messages import Header
+    from services.lidar.params import LidarParams
+    from services.lidar.pipeline import process, to_messages
+
+    lidar_params = LidarParams()
+    for seq, frame in enumerate(track(list(iter_object_frames(root)), "sarbot eval vision: frames")):
+        if frame.label_path is None:
+            continue
+        calib = frame.calibration()
+        if not lidar:
+            yield frame.name, frame.image(), frame.labels(), calib.P
+            continue
+        header = Header(stamp=float(seq), frame_id="velodyne", seq=seq)
+        clusters, _ = to_messages(process(frame.points(), lidar_params), header, lidar_params)
+        yield frame.name, frame.image(), frame.labels(), calib.P, clusters, calib
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -199,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.vision.models import ModelError
     from services.vision.params import VisionParams
     from services.vision.persons import build
+    from services.vision.pipeline import guided_crops
 
     parser = argparse.ArgumentParser(prog="sarbot eval vision", description=__doc__.splitlines()[0])
     parser.add_argument("dirs", type=Path, nargs="+", help="KITTI object folders (with image_2/, label_2/)")
@@ -209,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-tiles", action="store_true", help="whole-image pass only (COCO model)")
     parser.add_argument("--person-model", action="store_true",
                         help="persons from the person model (services/vision/persons.py)")
+    parser.add_argument("--no-crops", action="store_true",
+                        help="no LiDAR-guided crops (services/vision/crops.py)")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     per_folder: dict[str, dict[str, ClassScore]] = {}
@@ -216,10 +234,17 @@ def main(argv: list[str] | None = None) -> int:
         config = DetectorConfig(threads=args.threads, **EVAL_SETTINGS)
         if args.no_tiles:
             config.tile_aspect = None
-        detector = build(VisionParams(threads=args.threads, person_model=args.person_model),
-                         args.model, coco_config=config)
+        params = VisionParams(threads=args.threads, person_model=args.person_model,
+                              crops=not args.no_crops)
+        detector = build(params, args.model, coco_config=config)
+
+        def detect(image: np.ndarray, clusters: Clusters | None = None,
+                   calib: Calibration | None = None) -> list[Detection]:
+            return guided_crops(detector, params, image, detector.detect(image), clusters, calib)[0]
+
         for d in args.dirs:
-            per_folder[str(d)] = evaluate(kitti_frames(d), detector.detect, explain=args.explain)
+            per_folder[str(d)] = evaluate(kitti_frames(d, lidar=params.crops), detect,
+                                          explain=args.explain)
     except (ModelError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -15,6 +15,7 @@ from common import keys
 from common.codec import decode, encode, encoding_of
 from common.datasets.kitti import iter_object_frames
 from common.messages import (
+    Clusters,
     CompressedImage,
     Detections,
     FloorAssessment,
@@ -22,6 +23,8 @@ from common.messages import (
     ServiceStats,
 )
 from common.node import get, reply_with
+from services.lidar.params import LidarParams
+from services.lidar.pipeline import process, to_messages
 from tests.helpers import endpoint, installed_model, python, wait_for
 
 pytestmark = pytest.mark.slow
@@ -81,7 +84,8 @@ def test_service_publishes_detections_floor_and_overlay(
     assert dets.items, svc.output
     got = dets.items[-1]
     assert (got.image_width, got.image_height) == (w, h)
-    assert got.header.stamp == 100.0 and got.model == "yolov3-tiny.onnx"
+    assert got.header.stamp == 100.0 and got.model.startswith("yolov3-tiny.onnx")
+    assert got.crops == []  # no LiDAR clusters: no crops, and no waiting for them
     assert any(d.role == "victim" for d in got.detections)  # KITTI 000000's pedestrian
     assert not got.quality.degraded
     assert floors.items and floors.items[-1].header.stamp == 100.0
@@ -107,6 +111,20 @@ def test_service_publishes_detections_floor_and_overlay(
     wait_for(lambda: any(d.header.stamp == 102.0 for d in dets.items[n:]), 20,
              "detections after bad frames")
     assert svc.p.poll() is None
+
+    # LiDAR-guided crops: the lidar service's Clusters of the frame's stamp guide them
+    if "crops:" in got.model:
+        lp = LidarParams()
+        clusters, _ = to_messages(process(frame.points(), lp), Header(stamp=103.0, frame_id="velodyne"), lp)
+        n = len(dets.items)
+        for _ in range(20):
+            session.put(keys.clusters("r1"), encode(clusters), encoding=zenoh.Encoding(encoding_of(Clusters)))
+            put_image(session, kitti_jpeg, w, h, 103.0)
+            time.sleep(0.5)
+            if any(d.header.stamp == 103.0 and d.crops for d in dets.items[n:]):
+                break
+        crop = next(d for d in dets.items[n:] if d.header.stamp == 103.0 and d.crops)
+        assert all(x2 - x1 == y2 - y1 and x1 >= 0 and x2 <= w and y2 <= h for x1, y1, x2, y2 in crop.crops)
     calib_q.undeclare()
     assert svc.stop() == 0
 

@@ -362,6 +362,53 @@ class Detector:
             windows += tile_windows(width, height, self.config.tile_size, self.config.tile_overlap)
         return windows
 
+    def detect_windows(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]]
+                       ) -> list[Detection]:
+        """Detections on the image windows (x, y, w, h), all run as ONE batch (the model's
+        batch dimension must be free), in full-image pixels, merged with NMS, best first.
+        A box cut by a window edge inside the image is dropped (the object reaches beyond
+        the window: the whole-frame pass sees it)."""
+        if not windows:
+            return []
+        h, w = image_bgr.shape[:2]
+        blobs, boxes_lb = [], []
+        for x, y, ww, hh in windows:
+            net_img, lb = letterbox(image_bgr[y : y + hh, x : x + ww], self.input_hw)
+            blobs.append(to_blob(net_img))
+            boxes_lb.append(lb)
+        outs = self.session.run(None, {self.input_name: np.concatenate(blobs)})
+        all_boxes, all_scores, all_ids = [], [], []
+        for k, ((x, y, ww, hh), lb) in enumerate(zip(windows, boxes_lb, strict=True)):
+            boxes, scores = decode_output(self.layout, [o[k : k + 1] for o in outs], len(self.names),
+                                          self.anchors, self.input_hw)
+            boxes, best, ids = select(lb.to_image(boxes), scores, self.thresholds)
+            ok = _inside_tile(boxes, ww, hh, x > 0, y > 0, x + ww < w, y + hh < h)
+            boxes, best, ids = boxes[ok], best[ok], ids[ok]
+            boxes[:, [0, 2]] += x
+            boxes[:, [1, 3]] += y
+            all_boxes.append(boxes)
+            all_scores.append(best)
+            all_ids.append(ids)
+        return self._finish(np.concatenate(all_boxes), np.concatenate(all_scores),
+                            np.concatenate(all_ids), w, h)
+
+    def _finish(self, boxes: np.ndarray, scores: np.ndarray, ids: np.ndarray, w: int, h: int
+                ) -> list[Detection]:
+        boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)  # (out= on a fancy index writes a copy)
+        boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, h)
+        groups = self.nms_class[ids]
+        keep = nms(boxes, scores, groups, self.config.iou_threshold)
+        if self.config.contain_threshold is not None:
+            keep = merge_contained(boxes, scores, groups, keep, self.config.contain_threshold)
+        keep = keep[: self.config.max_detections]
+        return [
+            Detection(
+                class_id=int(ids[k]), label=self.names[ids[k]], role=self.roles[ids[k]],
+                score=float(min(1.0, scores[k])), box=tuple(float(v) for v in boxes[k]),
+            )
+            for k in keep
+        ]
+
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         """Detections in image pixels, merged over all passes, best first."""
         h, w = image_bgr.shape[:2]
@@ -377,20 +424,5 @@ class Detector:
             all_boxes.append(boxes)
             all_scores.append(best)
             all_ids.append(ids)
-        boxes = np.concatenate(all_boxes)
-        scores = np.concatenate(all_scores)
-        ids = np.concatenate(all_ids)
-        boxes[:, [0, 2]] = np.clip(boxes[:, [0, 2]], 0, w)  # (out= on a fancy index writes a copy)
-        boxes[:, [1, 3]] = np.clip(boxes[:, [1, 3]], 0, h)
-        groups = self.nms_class[ids]
-        keep = nms(boxes, scores, groups, self.config.iou_threshold)
-        if self.config.contain_threshold is not None:
-            keep = merge_contained(boxes, scores, groups, keep, self.config.contain_threshold)
-        keep = keep[: self.config.max_detections]
-        return [
-            Detection(
-                class_id=int(ids[k]), label=self.names[ids[k]], role=self.roles[ids[k]],
-                score=float(min(1.0, scores[k])), box=tuple(float(v) for v in boxes[k]),
-            )
-            for k in keep
-        ]
+        return self._finish(np.concatenate(all_boxes), np.concatenate(all_scores),
+                            np.concatenate(all_ids), w, h)

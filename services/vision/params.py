@@ -38,6 +38,36 @@ class VisionParams(BaseModel):
                                      description="the person model's input rows (short side)")
     person_max_width: int = Field(default=2048, ge=32, multiple_of=32,
                                   description="the person model's most input columns (long side)")
+    crops: bool = Field(
+        default=True,
+        description="detect persons again, with the person model, on enlarged crops around "
+                    "person-sized LiDAR clusters (services/vision/crops.py)")
+    crop_input: int = Field(default=160, ge=32, multiple_of=32,
+                            description="the person model's input side on a crop, px")
+    crop_threshold: float = Field(default=0.5, ge=0, le=1, description="the person model's score on a crop")
+    crop_margin: float = Field(default=0.3, ge=0, le=2,
+                               description="a crop adds this share of the cluster's image box each side")
+    crop_min_side: int = Field(default=64, ge=16, description="a crop is at least this wide, px")
+    crop_max_box: float = Field(
+        default=150.0, gt=0,
+        description="clusters whose image box is taller are left to the whole-frame pass, px")
+    crop_max: int = Field(default=8, ge=1, le=64, description="crops per frame at most (nearest first)")
+    crop_skip_seen: bool = Field(
+        default=True, description="no crop for a cluster a whole-frame box already covers")
+    crop_seen_cover: float = Field(
+        default=0.8, gt=0, le=1, description="a cluster's image box this much inside a box is covered")
+    crop_agree: float | None = Field(
+        default=0.0, ge=0,
+        description="a crop's person counts only with its centre inside a guiding cluster's image box "
+                    "grown by this share of it each side (none: every box of the crop)")
+    crop_size_margin: float = Field(
+        default=0.15, ge=0, le=1, description="the person size ranges are widened this much, m")
+    crop_min_points: int = Field(default=10, ge=1, description="clusters with fewer points are not cropped")
+    crop_max_age_s: float = Field(
+        default=0.05, gt=0, description="clusters this close in stamp to the frame guide its crops, s")
+    crop_wait_s: float = Field(
+        default=0.2, ge=0,
+        description="after the whole-frame pass, wait this long for the frame's clusters, s (wall clock)")
     floor: bool = Field(default=True, description="assess the floor and obstacles on it")
     lidar_floor: bool = Field(default=True, description="use LiDAR ground points for the floor")
     lidar_max_age_s: float = Field(default=0.5, gt=0, description="scan/frame stamp difference")

@@ -12,6 +12,7 @@ the person model's (:class:`Detectors`).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -62,14 +63,32 @@ class PersonModel:
         h, w = image_bgr.shape[:2]
         return self.detector(w, h).detect(image_bgr)
 
+    def crop_detector(self, side: int, threshold: float) -> Detector:
+        """The model at a ``side``×``side`` input with a free batch dimension (the crops of a
+        frame in one run), scoring a person at ``threshold``; built once."""
+        key = (-side, int(round(threshold * 1e6)))
+        if key not in self._detectors:
+            config = replace(self._config, score_threshold=threshold)
+            self._detectors[key] = Detector(yolov8.resize(self._bytes, side, side, batch=True), config,
+                                            name=f"{self._name}@{side}x{side}xN")
+        return self._detectors[key]
+
 
 class Detectors:
     """The COCO detector, with its person boxes replaced by the person model's when there is one."""
 
-    def __init__(self, coco: Detector, person: PersonModel | None = None) -> None:
+    def __init__(self, coco: Detector, person: PersonModel | None = None,
+                 crops: PersonModel | None = None, crop_input: int = 160,
+                 crop_threshold: float = 0.5) -> None:
+        """``person``: persons of the whole frame from the person model; ``crops``: the
+        person model on LiDAR-guided crops (:mod:`services.vision.crops`)."""
         self.coco = coco
         self.person = person
-        self.model_name = coco.model_name + (f"+{person._name}" if person else "")
+        self.crops = crops
+        self.crop_input = crop_input
+        self.crop_threshold = crop_threshold
+        self.model_name = coco.model_name + (f"+{person._name}" if person else "") + (
+            f"+crops:{crops._name}" if crops else "")
 
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         """Every detection of the frame, best first."""
@@ -78,15 +97,33 @@ class Detectors:
             dets = [d for d in dets if d.label != "person"] + self.person.detect(image_bgr)
         return sorted(dets, key=lambda d: -d.score)
 
+    def detect_crops(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]]
+                     ) -> list[Detection]:
+        """Persons on the windows (x, y, side, side), one batch, in full-image pixels; none
+        without a crop model."""
+        if self.crops is None or not windows:
+            return []
+        return self.crops.crop_detector(self.crop_input, self.crop_threshold).detect_windows(
+            image_bgr, windows)
+
 
 def build(params: VisionParams, coco: Path | None = None, person: Path | None = None,
           coco_config: DetectorConfig | None = None) -> Detectors:
     """The detectors ``params`` ask for: the installed models unless paths are given
-    (:class:`services.vision.models.ModelError` when one is missing)."""
-    from services.vision.models import model_path, person_model_path
+    (:class:`services.vision.models.ModelError` when one is missing; without the person
+    model, ``crops`` are left out unless ``person_model`` asks for it too: see
+    ``Detectors.crops``)."""
+    from services.vision.models import ModelError, model_path, person_model_path
 
     detector = Detector(coco or model_path(), coco_config or params.detector_config())
-    if not params.person_model:
+    if not (params.person_model or params.crops):
         return Detectors(detector)
-    return Detectors(detector, PersonModel(person or person_model_path(), params.person_config(),
-                                           params.person_input_height, params.person_max_width))
+    if person is None and not params.person_model:
+        try:  # crops alone (the default) do without a person model: the frame pass still runs
+            person = person_model_path()
+        except ModelError:
+            return Detectors(detector)
+    model = PersonModel(person or person_model_path(), params.person_config(),
+                        params.person_input_height, params.person_max_width)
+    return Detectors(detector, model if params.person_model else None,
+                     model if params.crops else None, params.crop_input, params.crop_threshold)

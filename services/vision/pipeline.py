@@ -10,19 +10,23 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from common.messages import (
+    Box2D,
     Calibration,
     Clusters,
     CompressedImage,
+    Detection,
     Detections,
     FloorAssessment,
     Header,
     PointCloud,
 )
+from services.vision.crops import agrees, crop_plan, merge
 from services.vision.floor import FloorPlane, FloorResult, assess_floor, lidar_floor_mask
 from services.vision.frames import decode_image
 from services.vision.params import VisionParams
@@ -39,6 +43,74 @@ class FrameResult:
     frame: np.ndarray
     floor_details: FloorResult | None
     inference_ms: float
+    crop_ms: float = 0.0
+    crops_waited: bool = False  # crops were on but the frame's clusters did not come in time
+
+
+def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
+                 detections: list[Detection], clusters: Clusters | None, calib: Calibration | None
+                 ) -> tuple[list[Detection], list[Box2D]]:
+    """The frame's detections joined by the person model's on LiDAR-guided crops
+    (:mod:`services.vision.crops`), and the crop windows (x1, y1, x2, y2); the detections
+    unchanged without crops, clusters, a calibration of the frame's size or a crop model."""
+    h, w = frame.shape[:2]
+    if (not params.crops or getattr(detector, "crops", None) is None or clusters is None or calib is None
+            or (calib.image_width, calib.image_height) != (w, h)):
+        return detections, []
+    windows, guides = crop_plan(clusters.clusters, calib, clusters.header.frame_id, margin=params.crop_margin,
+                           min_side=params.crop_min_side, max_box=params.crop_max_box,
+                           max_crops=params.crop_max, size_margin=params.crop_size_margin,
+                           min_points=params.crop_min_points,
+                           seen=[d.box for d in detections] if params.crop_skip_seen else (),
+                           seen_cover=params.crop_seen_cover)
+    if not windows:
+        return detections, []
+    found = detector.detect_crops(frame, windows)
+    if params.crop_agree is not None:
+        found = agrees(found, guides, params.crop_agree)
+    boxes = [(float(x), float(y), float(x + s), float(y + t)) for x, y, s, t in windows]
+    return merge(detections, found, params.iou_threshold), boxes
+
+
+#: A LiDAR whose newest Clusters are older than this (sensor time) than the frame is not
+#: waited for.
+LIVE_S = 1.0
+
+
+@dataclass
+class ClusterBuffer:
+    """The lidar service's newest Clusters; :meth:`at` waits a while for a frame's own."""
+
+    depth: int = 4
+    _items: deque[Clusters] = field(default_factory=deque)
+    _cond: threading.Condition = field(default_factory=threading.Condition)
+
+    def add(self, clusters: Clusters) -> None:
+        with self._cond:
+            self._items.append(clusters)
+            while len(self._items) > self.depth:
+                self._items.popleft()
+            self._cond.notify_all()
+
+    def _nearest(self, stamp: float, max_age: float) -> Clusters | None:
+        near = [c for c in self._items if abs(c.header.stamp - stamp) <= max_age]
+        return min(near, key=lambda c: abs(c.header.stamp - stamp)) if near else None
+
+    def at(self, stamp: float, max_age: float, wait_s: float = 0.0) -> Clusters | None:
+        """The Clusters whose stamp is nearest ``stamp`` within ``max_age``; waits up to
+        ``wait_s`` (wall clock) for them while none is newer than ``stamp``, and only when
+        Clusters came within ``LIVE_S`` of the frame's stamp (no LiDAR, no waiting)."""
+        deadline = time.monotonic() + wait_s
+        with self._cond:
+            if not self._items or self._items[-1].header.stamp < stamp - LIVE_S:
+                return None
+            while True:
+                found = self._nearest(stamp, max_age)
+                newer = any(c.header.stamp > stamp + max_age for c in self._items)
+                left = deadline - time.monotonic()
+                if found is not None or newer or left <= 0:
+                    return found
+                self._cond.wait(left)
 
 
 @dataclass
@@ -58,7 +130,16 @@ class Vision:
         self.detector = detector
         self.calibration: Calibration | None = None
         self.lidar = LidarFloor()
+        self.clusters = ClusterBuffer()
         self._lock = threading.Lock()
+
+    def set_clusters(self, clusters: Clusters) -> None:
+        """The lidar service's Clusters: its ground plane (with ``lidar_floor``), and the
+        person-sized clusters that guide the crops of the frame of their stamp (with ``crops``)."""
+        if self.params.floor and self.params.lidar_floor:
+            self.set_ground(clusters)
+        if self.params.crops:
+            self.clusters.add(clusters)
 
     def set_ground(self, clusters: Clusters) -> None:
         """Keep the lidar service's ground plane, expressed in the LiDAR frame."""
@@ -106,13 +187,24 @@ class Vision:
         t0 = time.perf_counter()
         detections = self.detector.detect(frame)
         infer_ms = (time.perf_counter() - t0) * 1e3
+        windows: list[Box2D] = []
+        crop_ms, waited = 0.0, False
+        if (self.params.crops and getattr(self.detector, "crops", None) is not None
+                and self.calibration is not None):
+            clusters = self.clusters.at(msg.header.stamp, self.params.crop_max_age_s, self.params.crop_wait_s)
+            waited = clusters is None
+            t1 = time.perf_counter()
+            detections, windows = guided_crops(self.detector, self.params, frame, detections, clusters,
+                                               self.calibration)
+            crop_ms = (time.perf_counter() - t1) * 1e3
         det_msg = Detections(header=header, image_width=w, image_height=h, detections=detections,
                              quality=quality, model=self.detector.model_name,
-                             inference_ms=infer_ms)
+                             inference_ms=infer_ms + crop_ms, crops=windows)
         if not self.params.floor:
-            return FrameResult(det_msg, None, frame, None, infer_ms)
+            return FrameResult(det_msg, None, frame, None, infer_ms + crop_ms, crop_ms, waited)
         use_image = not (quality.degraded and quality.reason in ("dark", "smoke"))
         floor = assess_floor(frame, (w, h), self.params.floor_config,
                              lidar_mask=self._lidar_mask(msg.header.stamp, (w, h)),
                              plane=self._plane(), use_image=use_image)
-        return FrameResult(det_msg, floor.message(header, w, h), frame, floor, infer_ms)
+        return FrameResult(det_msg, floor.message(header, w, h), frame, floor, infer_ms + crop_ms,
+                           crop_ms, waited)

@@ -1,6 +1,8 @@
 """The vision service: camera images → Detections (with image quality) and FloorAssessment.
 
 Per frame: decode (bad payloads are counted and dropped), image quality, YOLO detection,
+then the person model again on enlarged crops around the person-sized clusters of the
+lidar service's Clusters of the frame's stamp (waiting up to ``crop_wait_s`` for them),
 floor accessibility and obstacles. The floor comes from the image, joined by the LiDAR's
 ground points when a calibration (a ``get`` on ``sar/<robot>/calib``), a recent scan and
 a ground plane (from the lidar service's Clusters) are at hand; on a degraded frame (dark,
@@ -83,16 +85,24 @@ def serve(node: Node, settings: VisionSettings, vision: Vision) -> None:
                     header=dets.header, width=frame.shape[1], height=frame.shape[0],
                     data=jpeg.tobytes()))
         node.timing("inference_ms", result.inference_ms)
+        if dets.crops:
+            node.timing("crop_ms", result.crop_ms)
+            node.count("crops", len(dets.crops))
+            node.count("crop_persons", sum(d.origin == "crop" for d in dets.detections))
+        if result.crops_waited:
+            node.count("crops_no_clusters")
         node.timing("frame_ms", (time.perf_counter() - t0) * 1e3)
         if dets.quality.degraded:
             node.count(f"degraded_{dets.quality.reason}")
         return out
 
-    if settings.params.floor and settings.params.lidar_floor:
+    lidar_floor = settings.params.floor and settings.params.lidar_floor
+    if lidar_floor or settings.params.crops:
         @node.subscribe(keys.CLUSTERS, policy="latest")
         def on_clusters(msg: Clusters) -> None:
-            vision.set_ground(msg)
+            vision.set_clusters(msg)
 
+    if lidar_floor:
         @node.subscribe(keys.LIDAR3D_POINTS.bind(lidar="*"), policy="latest")
         def on_points(msg: PointCloud) -> None:
             vision.set_points(msg)
@@ -107,5 +117,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     vision = Vision(settings.params, detector)
     with Node("vision", settings) as node:
+        if settings.params.crops and detector.crops is None:
+            node.log.warning("crops_off", reason="person model not installed: sarbot models install")
         serve(node, settings, vision)
         return node.run()

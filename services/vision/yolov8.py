@@ -10,7 +10,12 @@ bit for bit (:func:`resize` checks that the ones it replaces are exactly those).
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    import onnx
 
 STRIDES = (8, 16, 32)
 
@@ -30,8 +35,10 @@ def anchor_grid(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
             np.concatenate(strides)[None].astype(np.float32))
 
 
-def resize(model_bytes: bytes, height: int, width: int) -> bytes:
-    """The serialized model with input ``height × width`` (multiples of 32)."""
+def resize(model_bytes: bytes, height: int, width: int, batch: bool = False) -> bytes:
+    """The serialized model with input ``height × width`` (multiples of 32); with ``batch``
+    its batch dimension is free (``N × 3 × height × width``: several crops in one run):
+    the reshapes' leading 1 becomes 0 (keep the input's batch)."""
     import onnx
     from onnx import numpy_helper
 
@@ -70,9 +77,36 @@ def resize(model_bytes: bytes, height: int, width: int) -> bytes:
             raise ResizeError(f"{node.name}: upsampling to fixed sizes cannot be resized")
     dims[2].dim_value, dims[3].dim_value = height, width
     model.graph.output[0].type.tensor_type.shape.dim[2].dim_value = n_new
+    if batch:
+        _free_batch(model)
     del model.graph.value_info[:]
     for prop in model.metadata_props:
         if prop.key == "imgsz":
             prop.value = f"[{height}, {width}]"
     onnx.checker.check_model(model)
     return bytes(model.SerializeToString())
+
+
+def _free_batch(model: onnx.ModelProto) -> None:
+    """Make the batch dimension symbolic: every Reshape's constant shape starting with 1
+    starts with 0 instead (ONNX: copy that dimension from the input)."""
+    from onnx import numpy_helper
+
+    shapes = {n.input[1] for n in model.graph.node if n.op_type == "Reshape" and len(n.input) > 1}
+    for i, tensor in enumerate(model.graph.initializer):
+        if tensor.name not in shapes:
+            continue
+        arr = numpy_helper.to_array(tensor)
+        if arr.dtype == np.int64 and arr.ndim == 1 and len(arr) and arr[0] == 1:
+            new = arr.copy()
+            new[0] = 0
+            model.graph.initializer[i].CopyFrom(numpy_helper.from_array(new, tensor.name))
+    for node in model.graph.node:
+        if node.op_type == "Reshape":
+            for attr in node.attribute:
+                if attr.name == "allowzero" and attr.i:
+                    raise ResizeError(f"{node.name}: allowzero reshapes cannot take a free batch")
+    for value in (model.graph.input[0], model.graph.output[0]):
+        dim = value.type.tensor_type.shape.dim[0]
+        dim.ClearField("dim_value")
+        dim.dim_param = "batch"

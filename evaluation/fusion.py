@@ -224,13 +224,14 @@ def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
         empty = fi.clusters.model_copy(update={"clusters": [], "hazards": [], "ground": ground,
                                                "n_input_points": 0})
         runs = {
-            "camera": (empty, fi.detections),
-            "lidar": (fi.clusters.model_copy(update={"hazards": []}), None),
-            "camera+lidar": (fi.clusters.model_copy(update={"hazards": []}), fi.detections),
+            "camera": (empty, fi.detections, None),
+            "lidar": (fi.clusters.model_copy(update={"hazards": []}), None, None),
+            "camera+lidar": (fi.clusters.model_copy(update={"hazards": []}), fi.detections,
+                             fi.points[:, :3].astype(np.float64)),  # the raw scan: frustum search
         }
-        for modality, (clusters, dets) in runs.items():
+        for modality, (clusters, dets, raw) in runs.items():
             fusion = Fusion(DEFAULT_ROBOT_ID, params, fi.calib)
-            result = fusion.fuse(clusters, dets)
+            result = fusion.fuse(clusters, dets, raw)
             assert result.objects is not None
             preds = predictions(result.objects.objects, fi.detections.detections)
             score_frame(
@@ -287,8 +288,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="persons from the person model (services/vision/persons.py)")
     parser.add_argument("--no-crops", action="store_true",
                         help="no LiDAR-guided crops (services/vision/crops.py)")
+    parser.add_argument("--frustum", action="store_true",
+                        help="search camera persons no cluster explains in the raw scan "
+                             "(services/fusion/frustum.py)")
     args = parser.parse_args(argv)
     crit = Criteria()
+    fparams = FusionParams(frustum_search=args.frustum)
     per_folder: dict[str, dict[str, dict[str, ClassScore]]] = {}
     try:
         vparams = VisionParams(threads=args.threads, person_model=args.person_model,
@@ -296,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
         detector = build(vparams, args.model)
         for d in args.dirs:
             per_folder[str(d)] = evaluate(frame_inputs(d, detector, crit, args.explain, vparams),
-                                          criteria=crit, explain=args.explain)
+                                          fparams, criteria=crit, explain=args.explain)
     except (ModelError, DatasetError, FileNotFoundError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1

@@ -132,7 +132,7 @@ class CountingSession:
 def test_the_crops_of_a_frame_run_as_one_batch_and_map_back_to_full_image_pixels() -> None:
     det = Detector(box_model(), DetectorConfig(score_threshold=0.5, tile_aspect=None), name="box")
     counting = CountingSession(det.session)
-    det.session = counting  # type: ignore[assignment]
+    det.session = counting
     image = np.zeros((375, 1242, 3), np.uint8)
     windows = [(100, 50, 100, 100), (600, 200, 128, 128), (1000, 100, 64, 64)]
     for x, y, s, _ in windows[:2]:

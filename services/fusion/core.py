@@ -38,12 +38,14 @@ from common.messages import (
     Odometry,
     Opening,
     Openings,
+    PointCloud,
     Report,
     Role,
     Source,
     Vec3,
 )
 from services.fusion import associate as assoc
+from services.fusion import frustum
 from services.fusion.openings import door_state, prepare, recessed_doors, wall_gaps
 from services.fusion.params import FusionParams
 from services.fusion.reports import ImageBuffer, Reporter, crop_jpeg
@@ -151,6 +153,8 @@ class Fusion:
         self._widths: dict[int, _Widths] = {}
         self.victims = VictimMap(p)
         self._ceiling_seen: deque[float] = deque()  # stamps of the recent scans that saw a ceiling
+        self._clouds: deque[PointCloud] = deque(maxlen=3)  # raw scans, for the frustum search
+        self._searched: list[int] = []  # detections the frustum search placed this scan
 
     # --- bookkeeping -------------------------------------------------------------------
 
@@ -215,8 +219,25 @@ class Fusion:
 
     # --- objects ----------------------------------------------------------------------------
 
-    def fuse(self, clusters: Clusters, det: Detections | None) -> FrameResult:
-        """One 3D scan with its camera frame (or None) → FusedObjects and reports."""
+    def add_points(self, cloud: PointCloud) -> None:
+        """A raw 3D scan, for the camera person boxes no cluster explains (:mod:`frustum`)."""
+        self._clouds.append(cloud)
+
+    def points_for(self, clusters: Clusters) -> np.ndarray | None:
+        """The raw scan of ``clusters``' stamp (within the pairing slop), in their frame."""
+        near = [c for c in self._clouds if abs(c.header.stamp - clusters.header.stamp) <= self.params.slop()]
+        if not near or self.calibration is None:
+            return None
+        cloud = min(near, key=lambda c: abs(c.header.stamp - clusters.header.stamp))
+        pts = np.asarray(cloud.points[:, :3], dtype=np.float64)
+        if clusters.header.frame_id == "base" and cloud.header.frame_id != "base":
+            pts = transform(self.calibration.T_base_lidar3d, pts)
+        return pts
+
+    def fuse(self, clusters: Clusters, det: Detections | None, points: np.ndarray | None = None
+             ) -> FrameResult:
+        """One 3D scan with its camera frame (or None) → FusedObjects and reports; ``points``:
+        the raw scan in the clusters' frame (default: the one :meth:`add_points` kept)."""
         calib = self.calibration
         if calib is None:
             self.count("no_calibration")
@@ -238,6 +259,16 @@ class Fusion:
         boxes = np.array([b for _, b in objs]).reshape(-1, 4)
         by_cluster = {m.cluster: (m.detection, m.iou) for m in assoc.match(
             proj.boxes, proj.visible, boxes[:n_yolo], p.min_iou, p.centre_weight)}
+        shapes = classify_all(cl, p, self._ranges)
+        turn = math.atan2(t_base[1, 0], t_base[0, 0])
+        found: list[Observation] = []
+        self._searched = []
+        if p.frustum_search and camera_ok:
+            if points is None:
+                points = self.points_for(clusters)
+            if points is not None:
+                found = self._search_persons(clusters, objs[:n_yolo], by_cluster, shapes, points,
+                                             t_base, t_cam, turn)
         free = proj.visible.copy()
         free[list(by_cluster)] = False
         by_cluster |= {m.cluster: (n_yolo + m.detection, m.iou) for m in assoc.match(
@@ -245,8 +276,6 @@ class Fusion:
         obs: list[Observation] = []
         centres = transform(t_base, np.array([c.center for c in cl]).reshape(-1, 3))
         obb = transform(t_base, np.array([c.obb_center for c in cl]).reshape(-1, 3))
-        turn = math.atan2(t_base[1, 0], t_base[0, 0])
-        shapes = classify_all(cl, p, self._ranges)
         seen = (self.person_detectability(cl, shapes, corners, proj, calib, t_cam) if camera_ok
                 else np.zeros(len(cl)))
         for i, (c, shape) in enumerate(zip(cl, shapes, strict=True)):
@@ -266,7 +295,8 @@ class Fusion:
                                    detectability=0.0))
             else:
                 obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape.label))
-        matched = {j for j, _ in by_cluster.values()}
+        obs += found
+        matched = {j for j, _ in by_cluster.values()} | set(self._searched)
         # a floor obstacle no cluster corroborates, where a 3D scan covered the floor, is
         # dropped: vision's floor analysis alone is too noisy (README, measured)
         lidar_saw = clusters.n_input_points > 0
@@ -280,6 +310,46 @@ class Fusion:
         result = self._track_objects(obs, header, pose, camera_ok, state)
         result.reports += self._hazards(clusters, t_base, pose, header)
         return result
+
+    def _search_persons(self, clusters: Clusters, yolo: Sequence[tuple[Detection, np.ndarray]],
+                        by_cluster: dict[int, tuple[int, float]], shapes: Sequence[Shape],
+                        points: np.ndarray, t_base: np.ndarray, t_cam: np.ndarray, turn: float,
+                        ) -> list[Observation]:
+        """And back (:mod:`services.fusion.frustum`): each camera person box no cluster
+        explains (none matched, or the one matched is no person's size) searched in the raw
+        scan for a person-shaped group. Found ones become camera+LiDAR observations there (a
+        non-person cluster the box had taken goes back to being LiDAR-only, ``by_cluster``
+        is updated); their detection indices are kept in ``_searched``. Counted in
+        ``frustum_searches`` and ``frustum_found``."""
+        calib = self.calibration
+        assert calib is not None
+        self._searched = []
+        of_det = {j: i for i, (j, _) in by_cluster.items()}
+        ground = assoc.plane_in(clusters.ground, np.eye(4)) if clusters.ground is not None else None
+        out = []
+        for j, (d, box) in enumerate(yolo):
+            if d.role != "victim":
+                continue
+            i = of_det.get(j)
+            rematch = self.params.frustum_rematch and shapes[i].label not in frustum.PERSON_SHAPES \
+                if i is not None else False
+            if i is not None and not rematch:
+                continue
+            self.count("frustum_searches")
+            c = frustum.search(points, _box2d(box), calib.P, t_cam, ground, self.params)
+            if c is None:
+                continue
+            self.count("frustum_found")
+            if i is not None:
+                del by_cluster[i]
+            centre = transform(t_base, np.array([c.center]))[0]
+            obb = transform(t_base, np.array([c.obb_center]))[0]
+            yaw = math.remainder(c.obb_yaw + turn, math.tau)
+            where = _Where(centre, c.range, (_vec(obb), c.obb_size, yaw), c.height)
+            shape = classify_all([c], self.params, self._ranges)[0].label
+            out.append(self._fused(where, d, box, 0.5, shape))
+            self._searched.append(j)
+        return out
 
     def _indoor_labels(self, obs: list[Observation], clusters: Clusters) -> list[Observation]:
         """Under a ceiling (seen in ``ceiling_min_scans`` scans of the last ``indoor_hold_s``:

@@ -55,6 +55,23 @@ class FusionParams(BaseModel):
     )
     camera_default_half_depth: float = Field(default=0.3, ge=0, description="other labels, m")
 
+    frustum_search: bool = Field(
+        default=False,
+        description="a camera person box no cluster explains is searched in the raw scan for a "
+                    "person-shaped group (services/fusion/frustum.py); off: on KITTI it found no "
+                    "person more and added one false one (docs/benchmarks.md)")
+    frustum_core: float = Field(
+        default=0.6, gt=0, le=1,
+        description="the search takes the points in this central share of the box's columns")
+    frustum_rematch: bool = Field(
+        default=False,
+        description="also search for a person box matched to a cluster of no person's size (measured: "
+                    "loses a pedestrian of a merged pair on kitti/more)")
+    frustum_gap: float = Field(
+        default=0.5, gt=0, description="points farther apart along the ray are different objects, m")
+    frustum_min_height: float = Field(
+        default=0.15, ge=0, description="points this near the ground plane are ground, m")
+
     # --- LiDAR-only classes and victims ---------------------------------------------------
     person_min_height: float = Field(default=0.9, gt=0, description="standing person, m")
     person_max_height: float = Field(default=2.1, gt=0, description="standing person, m")

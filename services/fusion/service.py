@@ -29,6 +29,7 @@ from common.messages import (
     LaserScan,
     Odometry,
     Openings,
+    PointCloud,
     Report,
 )
 from common.node import Node, Publisher
@@ -145,6 +146,11 @@ def serve(node: Node, settings: FusionSettings) -> bool:
     @node.subscribe(keys.CAMERA_IMAGE.bind(cam=settings.camera), policy="latest", executor=serial)
     def on_image(msg: CompressedImage) -> None:
         fusion.add_image(msg)
+
+    if params.frustum_search:
+        @node.subscribe(keys.LIDAR3D_POINTS.bind(lidar="*"), policy="latest", executor=serial)
+        def on_points(msg: PointCloud) -> None:
+            fusion.add_points(msg)  # raw scans: camera persons no cluster explains are searched in them
 
     def tick() -> None:
         now = time.monotonic()

@@ -38,6 +38,11 @@ def test_the_person_behind_a_box_is_found_in_the_raw_points_and_the_wall_is_not_
     assert found is not None
     assert abs(found.center[0] - 8.0) < 0.3 and abs(found.center[1]) < 0.3
     assert 1.5 < found.height < 1.9 and found.n_points >= params.min_points
+    # inside a too-big cluster elsewhere: not this group
+    assert frustum.search(points, person_box(), calib.P, calib.T_cam_lidar3d, ground, params,
+                          within=(np.array([8.0, 2.0, 0.0]), 1.0)) is None
+    assert frustum.search(points, person_box(), calib.P, calib.T_cam_lidar3d, ground, params,
+                          within=(np.array([8.3, 0.5, 0.0]), 1.0)) is not None
     # a box where only the wall stands behind: nothing person-shaped there
     beside = image_box(calib, cluster(8.0, -3.0, size=(0.4, 0.4, 1.7)))
     assert frustum.search(points, beside, calib.P, calib.T_cam_lidar3d, ground, params) is None

@@ -336,7 +336,11 @@ class Fusion:
             if i is not None and not rematch:
                 continue
             self.count("frustum_searches")
-            c = frustum.search(points, _box2d(box), calib.P, t_cam, ground, self.params)
+            within = None
+            if i is not None:  # a part of the too-big cluster it had taken, or nothing
+                k = clusters.clusters[i]
+                within = (np.asarray(k.obb_center, dtype=np.float64), max(k.obb_size[:2]) / 2.0 + 0.3)
+            c = frustum.search(points, _box2d(box), calib.P, t_cam, ground, self.params, within)
             if c is None:
                 continue
             self.count("frustum_found")

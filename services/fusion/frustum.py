@@ -87,12 +87,13 @@ def as_cluster(points: np.ndarray, heights: np.ndarray, cid: int = 0) -> Cluster
 
 def search(points: np.ndarray, box: tuple[float, float, float, float], P: np.ndarray,
            t_cam: np.ndarray, ground: tuple[np.ndarray, float] | None, params: FusionParams,
-           ) -> Cluster | None:
+           within: tuple[np.ndarray, float] | None = None) -> Cluster | None:
     """The person-shaped group of points (N×3, the ground plane's frame) behind a camera
     person box, as a Cluster (that frame), or None. Points within ``frustum_min_height``
     of the ground are left out (with a ground plane); groups are split along the ray at
     ``frustum_gap``; the nearest one the shapes classify as a person (standing, lying,
-    cyclist) wins."""
+    cyclist) wins; with ``within`` (a centre and a radius, bird's eye) only a group whose
+    centre lies there (inside the too-big cluster the box was matched to)."""
     mask = in_frustum(points, box, P, t_cam, params.frustum_core, params.min_depth)
     pts = points[mask, :3].astype(np.float64)
     if ground is not None:
@@ -109,6 +110,8 @@ def search(points: np.ndarray, box: tuple[float, float, float, float], P: np.nda
         if len(g) < params.min_points:
             continue
         c = as_cluster(pts[g], heights[g])
+        if within is not None and np.hypot(*(np.asarray(c.center[:2]) - within[0][:2])) > within[1]:
+            continue
         if classify_all([c], params)[0].label in PERSON_SHAPES:
             return c
     return None

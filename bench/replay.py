@@ -35,7 +35,7 @@ from common.datasets.images import JpegCache
 from common.messages import Calibration, CompressedImage, Message, PointCloud
 from common.net import free_port
 from common.node import Node, open_session
-from common.playback.player import NodeSink, PlayOptions, Qos, play
+from common.playback.player import NodeSink, PlayOptions, play
 from services.replay.sources import Names, kitti_object_recording
 
 REPO = Path(__file__).resolve().parent.parent
@@ -95,7 +95,7 @@ class CountingSink(NodeSink):
         super().__init__(node)
         self.left = 2 * frames
 
-    def publish(self, key: str, kind: type[Message], payload: bytes, qos: Qos) -> None:
+    def publish(self, key: str, kind: type[Message], payload: bytes, qos: keys.QoS) -> None:
         super().publish(key, kind, payload, qos)
         self.left -= 1
 
@@ -137,7 +137,7 @@ class Keep:
     def __init__(self) -> None:
         self.payloads: list[tuple[str, bytes]] = []
 
-    def publish(self, key: str, kind: type[Message], payload: bytes, qos: Qos) -> None:
+    def publish(self, key: str, kind: type[Message], payload: bytes, qos: keys.QoS) -> None:
         self.payloads.append((key, payload))
 
     def calibration(self, key: str, calib: Calibration) -> None:

@@ -57,8 +57,9 @@ def streams() -> dict[str, tuple[float, Any]]:
 
 def publish(node: Node, key: str, rate: float, make: Any, sent: Counter[str], stop: float) -> None:
     """Publish seq 0, 1, 2 ... at ``rate`` until ``stop`` (monotonic), as a driver does (its
-    topic's QoS: dropped under congestion, the small streams one priority up). The first and the last go reliably, so that any true
-    loss lies between two received seqs, where the recorder must count it."""
+    topic's QoS: dropped under congestion, the small streams one priority up). The first and
+    the last go reliably, so that any true loss lies between two received seqs, where the
+    recorder must count it."""
     msg0: Message = make(0)
     pub = node.publisher(key, type(msg0), qos=keys.SENSOR_QOS[type(msg0)])
     fence = node.publisher(key, type(msg0), qos="events")

@@ -136,3 +136,15 @@ def test_a_person_behind_a_car_is_occluded_and_a_hanging_lamp_is_not() -> None:
     assert shape.label == "person"
     lamp_c, lamp_shape = shapes[(4, -4)]
     assert not lamp_c.occluded_below and lamp_shape.label == "structure"
+
+
+def test_profile_smoothing_equals_scipys_grey_closing_and_opening() -> None:
+    from scipy.ndimage import grey_closing, grey_opening
+
+    from services.lidar.people import _closing, _opening
+    rng = np.random.default_rng(0)
+    for size in (2, 3, 4):
+        for _ in range(200):
+            x = rng.random(int(rng.integers(1, 30))) * (rng.random() > 0.3)
+            want = grey_opening(grey_closing(x, size=size, mode="nearest"), size=size, mode="nearest")
+            assert np.allclose(_opening(_closing(x, size), size), want)

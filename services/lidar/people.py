@@ -25,19 +25,28 @@ no taller than a person (``people_max_top``) and between ``people_min_length`` a
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import grey_closing, grey_opening
 from scipy.spatial import cKDTree
 
+from services.lidar.cloud import voxel_downsample
 from services.lidar.cluster import _too_big, compact, dbscan
 from services.lidar.params import LidarParams
 
 
 def _axis(xy: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Unit vector of the weighted principal axis of the ground-plan points."""
-    d = xy - np.average(xy, axis=0, weights=w)
-    cov = (d * w[:, None]).T @ d
-    vals, vecs = np.linalg.eigh(cov)
-    return vecs[:, int(np.argmax(vals))]
+    """Unit vector of the weighted principal axis of the ground-plan points (the 2×2
+    covariance in closed form, as in ``boxes.py``)."""
+    d = xy - (w @ xy) / w.sum()
+    sxx, syy, sxy = (w * d[:, 0] ** 2).sum(), (w * d[:, 1] ** 2).sum(), (w * d[:, 0] * d[:, 1]).sum()
+    yaw = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    return np.array([np.cos(yaw), np.sin(yaw)])
+
+
+def _members(labels: np.ndarray) -> list[np.ndarray]:
+    """Indices of each label's points (labels 0…K-1), from one sort."""
+    order = np.argsort(labels, kind="stable")
+    n = int(labels.max()) + 1 if len(labels) else 0
+    bounds = np.searchsorted(labels[order], np.arange(n + 1))
+    return [order[bounds[k]:bounds[k + 1]] for k in range(n)]
 
 
 def top_profile(along: np.ndarray, heights: np.ndarray, bin_size: float, smooth: int = 0) -> np.ndarray:
@@ -49,8 +58,30 @@ def top_profile(along: np.ndarray, heights: np.ndarray, bin_size: float, smooth:
     out = np.zeros(int(k.max()) + 1)
     np.maximum.at(out, k, heights)
     if smooth > 1:
-        out = grey_opening(grey_closing(out, size=smooth, mode="nearest"), size=smooth, mode="nearest")
+        out = _opening(_closing(out, smooth), smooth)
     return out
+
+
+def _slide(x: np.ndarray, size: int, op: np.ufunc, origin: int) -> np.ndarray:
+    """``op`` (np.maximum, np.minimum) over windows of ``size`` slices, the ends repeated:
+    scipy.ndimage's grey dilation/erosion (mode "nearest"), without its per-call cost on
+    profiles of a few dozen slices."""
+    left = size // 2 + origin
+    padded = np.concatenate([np.repeat(x[:1], left), x, np.repeat(x[-1:], size - 1 - left)])
+    out = padded[:len(x)].copy()
+    for k in range(1, size):
+        op(out, padded[k:k + len(x)], out=out)
+    return out
+
+
+def _closing(x: np.ndarray, size: int) -> np.ndarray:
+    """scipy.ndimage.grey_closing(x, size, mode="nearest") (even windows placed as scipy's)."""
+    return _slide(_slide(x, size, np.maximum, -(1 - size % 2)), size, np.minimum, 0)
+
+
+def _opening(x: np.ndarray, size: int) -> np.ndarray:
+    """scipy.ndimage.grey_opening(x, size, mode="nearest")."""
+    return _slide(_slide(x, size, np.minimum, 0), size, np.maximum, -(1 - size % 2))
 
 
 def best_cut(profile: np.ndarray, bin_size: float, *, min_top: float, min_dip: float,
@@ -111,9 +142,11 @@ def split_cluster(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray,
     """Piece number (0…K-1) of each point of one cluster, cut at the valleys between its
     people's tops (``best_cut``, again on each piece); all 0 where nothing is cut. Where a
     cut leaves fewer than ``people_min_points`` on one side, those points are strays
-    (-1: a few returns of clutter beside a person would make them look 1.7 m long)."""
+    (-1: a few returns of clutter beside a person would make them look 1.7 m long), and so
+    are the low, sparse ends of the pieces of a split (``_low_tails``)."""
     out = np.zeros(len(xy), dtype=np.intp)
     todo = [np.arange(len(xy))]
+    done: list[np.ndarray] = []
     pieces = 0
     while todo:
         members = todo.pop()
@@ -138,10 +171,13 @@ def split_cluster(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray,
                         continue
         if cut is None:
             out[members] = pieces
-            out[members[_low_tails(xy[members], heights[members], weights[members], p)]] = -1
+            done.append(members)
             pieces += 1
         else:
             todo += [members[~cut], members[cut]]
+    if pieces > 1:
+        for members in done:
+            out[members[_low_tails(xy[members], heights[members], weights[members], p)]] = -1
     return out
 
 
@@ -191,8 +227,9 @@ def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labe
                           & (diag <= p.people_max_length * np.sqrt(2.0)))
     out = labels.copy()
     nxt = n
+    groups = _members(np.where(keep, labels, n))
     for c in cand:
-        members = np.flatnonzero(labels == c)
+        members = groups[c]
         along = xyz[members, :2] @ _axis(xyz[members, :2], weights[members])
         if along.max() - along.min() > p.people_max_length:
             continue
@@ -206,41 +243,51 @@ def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labe
     return compact(out)
 
 
+def _dbscan_cells(xyz: np.ndarray, weights: np.ndarray, p: LidarParams) -> np.ndarray:
+    """DBSCAN (``eps``, ``min_samples``) on ``cluster_voxel`` cell means weighted by the
+    points they hold, as the first level of ``cluster.cluster_points``: labels per point."""
+    vox = voxel_downsample(xyz, min(p.cluster_voxel, p.eps / 2))
+    w = np.bincount(vox.inverse, weights=weights, minlength=len(vox.points))
+    return dbscan(vox.points, p.eps, p.min_samples, w)[vox.inverse]
+
+
 def split_bridges(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labels: np.ndarray,
                   p: LidarParams) -> np.ndarray:
     """Clusters still too big for one object (longer than ``split_max_length`` or wider than
-    ``split_max_width`` after the DBSCAN hierarchy), re-clustered without their returns
-    lower than ``bridge_height``: on a kerb, grass or rubble, low returns link a person to
-    the wall or the hedge behind them at any radius, and the parts above them do not
-    touch. The low returns then join the nearest part within ``cluster_voxel``; the rest
-    are clustered among themselves (DBSCAN, ``eps``). Labels stay 0…K-1."""
+    ``split_max_width`` after the DBSCAN hierarchy), re-clustered (``_dbscan_cells``)
+    without their returns lower than ``bridge_height``: on a kerb, grass or rubble, low
+    returns link a person to the wall or the hedge behind them at any radius, and the parts
+    above them do not touch. The low returns then join the nearest part within
+    ``cluster_voxel``; the rest are clustered among themselves. Labels stay 0…K-1."""
     keep = labels >= 0
     if not keep.any() or p.bridge_height <= 0:
         return labels
     n = int(labels.max()) + 1
     big = np.flatnonzero(_too_big(xyz[:, :2], labels, n, p.split_max_length, p.split_max_width))
+    if not len(big):
+        return labels
+    groups = _members(np.where(keep, labels, n))
     out = labels.copy()
     nxt = n
     for c in big:
-        members = np.flatnonzero(labels == c)
+        members = groups[c]
         high = heights[members] >= p.bridge_height
         if high.sum() < 2:
             continue
-        hi_idx = members[high]
-        sub = dbscan(xyz[hi_idx], p.eps, p.min_samples, weights[hi_idx])
+        sub = _dbscan_cells(xyz[members[high]], weights[members[high]], p)
         if sub.max() < 1:
             continue
         piece = np.full(len(members), -1, dtype=np.intp)
         piece[high] = sub
         low = np.flatnonzero(~high)
-        if len(low):
-            labelled = np.flatnonzero(piece >= 0)
+        labelled = np.flatnonzero(piece >= 0)
+        if len(low) and len(labelled):
             dist, near = cKDTree(xyz[members[labelled]]).query(xyz[members[low]])
             close = dist <= p.cluster_voxel
             piece[low[close]] = piece[labelled[near[close]]]
             rest = low[~close]
             if len(rest):
-                lone = dbscan(xyz[members[rest]], p.eps, p.min_samples, weights[members[rest]])
+                lone = _dbscan_cells(xyz[members[rest]], weights[members[rest]], p)
                 piece[rest] = np.where(lone >= 0, lone + int(piece.max()) + 1, -1)
         out[members] = np.where(piece > 0, nxt + piece - 1, np.where(piece == 0, c, -1))
         nxt += max(int(piece.max()), 0)
@@ -256,15 +303,27 @@ def occluded_below(xyz: np.ndarray, heights: np.ndarray, labels: np.ndarray, sol
     it. A person behind a car or a table shows only the head and shoulders: a cluster
     that seems to float, but whose bottom is where the nearer object's shadow ends; a
     ceiling's ring, a beam or a lamp have free sight lines under them. Only clusters whose
-    lowest point is ``occluder_min_bottom`` above the ground are looked at."""
+    lowest point is ``occluder_min_bottom`` above the ground, whose top is at most
+    ``people_max_top`` and whose ground plan fits a ``people_max_piece`` square are looked at
+    (what else floats is structure whatever hides it: services.fusion.shapes)."""
     n = int(labels.max()) + 1 if (labels >= 0).any() else 0
     out = np.zeros(n, dtype=bool)
     keep = labels >= 0
     if n == 0:
         return out
+    lab = labels[keep]
     bottom = np.full(n, np.inf)
-    np.minimum.at(bottom, labels[keep], heights[keep])
-    cand = np.flatnonzero(bottom >= p.occluder_min_bottom)
+    top = np.full(n, -np.inf)
+    np.minimum.at(bottom, lab, heights[keep])
+    np.maximum.at(top, lab, heights[keep])
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    for k in range(2):
+        np.minimum.at(lo[:, k], lab, xyz[keep, k])
+        np.maximum.at(hi[:, k], lab, xyz[keep, k])
+    # only what could be a person's upper body: no taller, no wider than one
+    cand = np.flatnonzero((bottom >= p.occluder_min_bottom) & (top <= p.people_max_top)
+                          & (np.hypot(*(hi - lo).T) <= p.people_max_piece * np.sqrt(2.0)))
     if not len(cand):
         return out
     rho = np.hypot(xyz[:, 0], xyz[:, 1])
@@ -272,15 +331,24 @@ def occluded_below(xyz: np.ndarray, heights: np.ndarray, labels: np.ndarray, sol
     elev = np.arctan2(xyz[:, 2], rho)
     window = np.radians(p.occluder_rings * p.vertical_resolution_deg)
     occ = np.flatnonzero(solid)
+    occ = occ[np.argsort(az[occ])]  # by azimuth: each cluster looks at its own sector only
+    occ_az = az[occ]
+    groups = _members(np.where(keep, labels, n))
     for c in cand:
-        m = np.flatnonzero(labels == c)
+        m = groups[c]
         mid = np.arctan2(np.sin(az[m]).mean(), np.cos(az[m]).mean())
         rel = np.angle(np.exp(1j * (az[m] - mid)))
-        lo_az, hi_az = rel.min(), rel.max()
+        lo_az, hi_az = mid + rel.min(), mid + rel.max()
+        sectors = [(lo_az, hi_az)]  # split where the sector crosses ±π
+        if lo_az < -np.pi:
+            sectors = [(lo_az + 2 * np.pi, np.pi), (-np.pi, hi_az)]
+        elif hi_az > np.pi:
+            sectors = [(lo_az, np.pi), (-np.pi, hi_az - 2 * np.pi)]
+        o = np.concatenate([occ[np.searchsorted(occ_az, a):np.searchsorted(occ_az, b, side="right")]
+                            for a, b in sectors])
+        o = o[labels[o] != c]
         low = float(elev[m].min())
-        o = occ[labels[occ] != c]
-        orel = np.angle(np.exp(1j * (az[o] - mid)))
-        hidden = ((rho[o] < rho[m].min() - p.occluder_margin) & (orel >= lo_az) & (orel <= hi_az)
-                  & (elev[o] <= low) & (elev[o] >= low - window))
+        hidden = ((rho[o] < rho[m].min() - p.occluder_margin) & (elev[o] <= low)
+                  & (elev[o] >= low - window))
         out[c] = int(hidden.sum()) >= p.occluder_min_points
     return out

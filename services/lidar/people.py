@@ -222,9 +222,11 @@ def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labe
         np.minimum.at(lo[:, k], lab, xyz[keep, k])
         np.maximum.at(hi[:, k], lab, xyz[keep, k])
     diag = np.hypot(*(hi - lo).T)
+    mass = np.bincount(lab, weights[keep], n)  # a cut leaves people_min_points each side
     cand = np.flatnonzero((top >= p.people_min_top) & (top <= p.people_max_top)
                           & (bottom <= p.people_max_bottom) & (diag >= p.people_min_length)
-                          & (diag <= p.people_max_length * np.sqrt(2.0)))
+                          & (diag <= p.people_max_length * np.sqrt(2.0))
+                          & (mass >= 2 * p.people_min_points))
     out = labels.copy()
     nxt = n
     groups = _members(np.where(keep, labels, n))
@@ -330,10 +332,13 @@ def occluded_below(xyz: np.ndarray, heights: np.ndarray, labels: np.ndarray, sol
     az = np.arctan2(xyz[:, 1], xyz[:, 0])
     elev = np.arctan2(xyz[:, 2], rho)
     window = np.radians(p.occluder_rings * p.vertical_resolution_deg)
-    occ = np.flatnonzero(solid)
+    groups = _members(np.where(keep, labels, n))
+    lows = np.array([elev[groups[c]].min() for c in cand])
+    far = max(float(rho[groups[c]].min()) for c in cand)
+    # occluders: solid, nearer than the farthest candidate, in the elevations any looks at
+    occ = np.flatnonzero(solid & (rho < far) & (elev >= lows.min() - window) & (elev <= lows.max()))
     occ = occ[np.argsort(az[occ])]  # by azimuth: each cluster looks at its own sector only
     occ_az = az[occ]
-    groups = _members(np.where(keep, labels, n))
     for c in cand:
         m = groups[c]
         mid = np.arctan2(np.sin(az[m]).mean(), np.cos(az[m]).mean())

@@ -13,13 +13,19 @@ cue of human detection in 3D LiDAR (Navarro-Serment et al. 2010, "Pedestrian det
 and tracking using three-dimensional LADAR data"; Yan et al. 2020, "Online learning for
 3D LiDAR-based human detection", whose cluster features include slice profiles), used
 here to cut a cluster rather than to score it: the cut goes through the deepest valley
-between two tops that each reach a person's height (``people_min_top``), are at least
-``people_min_separation`` apart and stand ``people_min_dip`` above the valley; each side
+between two tops, one reaching a person's height (``people_min_top``), at least
+``people_min_separation`` apart and both ``people_min_dip`` above the valley; each side
 is cut again the same way. A cut must leave ``people_min_points`` LiDAR points on both
-sides. Only clusters standing on the ground (lowest point within ``people_max_bottom``),
-no taller than a person (``people_max_top``) and between ``people_min_length`` and
-``people_max_length`` long are looked at; the pieces are then classified by
-:mod:`services.fusion.shapes` like any cluster.
+sides (fewer are strays). Only clusters standing on the ground (lowest point within
+``people_max_bottom``), no taller than a person (``people_max_top``) and between
+``people_min_length`` and ``people_max_length`` long are looked at, and a split is kept
+only where ``people_min_people`` pieces are person-sized and none is longer than
+``people_max_other``; the pieces are then classified by :mod:`services.fusion.shapes`
+like any cluster (:func:`split_people`).
+
+Two more ways a person is lost at clustering: low returns (a kerb, grass, rubble) join
+them to the wall behind (:func:`split_bridges`), and something nearer hides their legs,
+so that what is seen floats like an overhang (:func:`occluded_below`).
 """
 
 from __future__ import annotations

@@ -290,10 +290,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="no LiDAR-guided crops (services/vision/crops.py)")
     parser.add_argument("--frustum", action="store_true",
                         help="search camera persons no cluster explains in the raw scan "
-                             "(services/fusion/frustum.py)")
+                             "(services/fusion/frustum.py; with frustum_rematch)")
     args = parser.parse_args(argv)
     crit = Criteria()
-    fparams = FusionParams(frustum_search=args.frustum)
+    fparams = FusionParams(frustum_search=args.frustum, frustum_rematch=args.frustum)
     per_folder: dict[str, dict[str, dict[str, ClassScore]]] = {}
     try:
         vparams = VisionParams(threads=args.threads, person_model=args.person_model,

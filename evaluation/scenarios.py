@@ -224,6 +224,7 @@ class ScenarioRun:
                                                   "n_input_points": 0})
         camera = self.fusions["camera"].fuse(no_clusters, dets).objects
         lidar = self.fusions["3D LiDAR"].fuse(clusters, None).objects
+        self.fusions["camera+3D LiDAR"].add_points(frame.points)  # the raw scan (frustum search)
         fused = self.fusions["camera+3D LiDAR"].fuse(clusters, dets).objects
         assert camera is not None and lidar is not None and fused is not None
         preds = {
@@ -368,6 +369,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="*", default=None, choices=list(SCENARIOS), help="these scenarios")
     parser.add_argument("--no-crops", action="store_true",
                         help="no LiDAR-guided crops (services/vision/crops.py)")
+    parser.add_argument("--frustum", action="store_true",
+                        help="search camera persons no cluster explains in the raw scan "
+                             "(services/fusion/frustum.py; with frustum_rematch)")
     args = parser.parse_args(argv)
     if args.stride < 1:
         parser.error("--stride must be ≥ 1")
@@ -377,7 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     except ModelError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    crit, params = Criteria(), FusionParams()
+    crit = Criteria()
+    params = FusionParams(frustum_search=args.frustum, frustum_rematch=args.frustum)
     results = {name: run(name, args.stride, args.frames, params, crit, detector, vision_params=vparams)
                for name in track(list(args.only or SCENARIOS), "sarbot eval scenarios: scenarios")}
     out = {"scenarios": results, "targets": summary(results),

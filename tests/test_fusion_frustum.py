@@ -64,3 +64,21 @@ def test_fusion_places_an_unexplained_person_box_where_the_raw_scan_shows_it() -
     off = Fusion("r1", FusionParams(), calib)  # the default: camera only, on the ground
     (alone,) = off.fuse(clusters, dets, points).objects.objects  # type: ignore[union-attr]
     assert alone.sources == ["camera"]
+
+
+def test_two_people_merged_into_one_cluster_are_each_placed_with_rematch() -> None:
+    calib = calibration()
+    pair = [Box((7.8, y - 0.2, -0.5), (8.2, y + 0.2, 1.2)) for y in (-0.45, 0.45)]
+    chests = [Box((7.68, y - 0.06, 0.4), (7.8, y + 0.06, 1.0)) for y in (-0.45, 0.45)]
+    points = scan(Scene(floor_z=-0.5, boxes=[*pair, *chests, WALL]), rings=64, azimuths=2048)
+    points = points[:, :3].astype(np.float64)
+    merged = cluster(8.0, 0.0, size=(0.4, 1.3, 1.7))
+    clusters = Clusters(header=Header(stamp=1.0, frame_id="base"), clusters=[merged], ground=FLOOR,
+                        n_input_points=len(points))
+    boxes = [image_box(calib, cluster(8.0, y, size=(0.4, 0.4, 1.7))) for y in (-0.45, 0.45)]
+    dets = detections(1.0, [person(b) for b in boxes])
+    fusion = Fusion("r1", FusionParams(frustum_search=True, frustum_rematch=True), calib)
+    objs = fusion.fuse(clusters, dets, points).objects.objects  # type: ignore[union-attr]
+    placed = sorted(o.position_base[1] for o in objs if o.sources == ["camera", "lidar3d"])
+    assert len(placed) == 2 and abs(placed[0] + 0.45) < 0.2 and abs(placed[1] - 0.45) < 0.2
+    assert fusion.counters["frustum_found"] == 2

@@ -268,7 +268,7 @@ class Fusion:
                 points = self.points_for(clusters)
             if points is not None:
                 found = self._search_persons(clusters, objs[:n_yolo], by_cluster, shapes, points,
-                                             t_base, t_cam, turn)
+                                             t_base, t_cam, turn, proj.boxes)
         free = proj.visible.copy()
         free[list(by_cluster)] = False
         by_cluster |= {m.cluster: (n_yolo + m.detection, m.iou) for m in assoc.match(
@@ -314,7 +314,7 @@ class Fusion:
     def _search_persons(self, clusters: Clusters, yolo: Sequence[tuple[Detection, np.ndarray]],
                         by_cluster: dict[int, tuple[int, float]], shapes: Sequence[Shape],
                         points: np.ndarray, t_base: np.ndarray, t_cam: np.ndarray, turn: float,
-                        ) -> list[Observation]:
+                        cluster_boxes: np.ndarray) -> list[Observation]:
         """And back (:mod:`services.fusion.frustum`): each camera person box no cluster
         explains (none matched, or the one matched is no person's size) searched in the raw
         scan for a person-shaped group. Found ones become camera+LiDAR observations there (a
@@ -331,8 +331,13 @@ class Fusion:
             if d.role != "victim":
                 continue
             i = of_det.get(j)
-            rematch = self.params.frustum_rematch and shapes[i].label not in frustum.PERSON_SHAPES \
-                if i is not None else False
+            rematch = False
+            if i is not None and self.params.frustum_rematch:
+                # the cluster is no person's size, or its image box is much wider than the
+                # person's: it holds more than this person (two side by side, a person at a car)
+                width = cluster_boxes[i, 2] - cluster_boxes[i, 0]
+                wide = width >= self.params.frustum_wide * (box[2] - box[0])
+                rematch = shapes[i].label not in frustum.PERSON_SHAPES or bool(wide)
             if i is not None and not rematch:
                 continue
             self.count("frustum_searches")

@@ -67,6 +67,10 @@ class FusionParams(BaseModel):
         default=False,
         description="also search for a person box matched to a cluster of no person's size (measured: "
                     "loses a pedestrian of a merged pair on kitti/more)")
+    frustum_wide: float = Field(
+        default=1.8, gt=1,
+        description="with frustum_rematch, also a cluster whose image box is this many times wider than "
+                    "the person box (it holds more than this person)")
     frustum_gap: float = Field(
         default=0.5, gt=0, description="points farther apart along the ray are different objects, m")
     frustum_min_height: float = Field(

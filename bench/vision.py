@@ -6,9 +6,10 @@ interleaved.
 Per frame: sarbot's full ``Detector.detect`` (letterbox, inference, decoding, NMS) vs
 OpenCV's ``blobFromImage`` + ``forward`` + ``NMSBoxes``.
 
-``defaults``: the vision stage's detectors with the person model (COCO model with tiles,
-plus the person model at the frame's aspect) against without (the COCO model alone), on
-KITTI's wide frames and on the photos, calls interleaved. Prints one JSON object (medians).
+``defaults``: the vision stage's detectors at the defaults (COCO model with tiles, then the
+person model on LiDAR-guided crops) against the old defaults (the COCO model alone) on
+KITTI's wide frames, and the person model on whole frames against the COCO model alone,
+calls interleaved. Prints one JSON object (medians).
 """
 
 from __future__ import annotations
@@ -27,10 +28,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from common.data import data_root  # noqa: E402
 from common.datasets.kitti import iter_object_frames  # noqa: E402
+from common.messages import Calibration, Clusters  # noqa: E402
 from services.vision.detector import Detector, DetectorConfig  # noqa: E402
 from services.vision.models import darknet_files, model_path  # noqa: E402
 from services.vision.params import VisionParams  # noqa: E402
 from services.vision.persons import build  # noqa: E402
+from services.vision.pipeline import guided_crops  # noqa: E402
 
 
 def timed(
@@ -79,17 +82,61 @@ def opencv_detector(
     return infer, detect
 
 
+def kitti_guided(n_frames: int = 4) -> list[tuple[np.ndarray, Clusters, Calibration]]:
+    """(image, Clusters, Calibration) of the first frames of kitti/object and kitti/more: the
+    LiDAR pipeline's clusters (the lidar service's work, not timed here) guide the crops."""
+    from common.messages import Header
+    from services.lidar.params import LidarParams
+    from services.lidar.pipeline import process, to_messages
+
+    lp = LidarParams()
+    out = []
+    for folder in ("object", "more"):
+        root = data_root() / "kitti" / folder
+        if not root.is_dir():
+            continue
+        for seq, f in enumerate(list(iter_object_frames(root))[:n_frames]):
+            header = Header(stamp=float(seq), frame_id="velodyne", seq=seq)
+            clusters, _ = to_messages(process(f.points(), lp), header, lp)
+            out.append((f.image(), clusters, f.calibration()))
+    return out
+
+
 def defaults(photos: list[np.ndarray], threads: int, n: int) -> dict[str, object]:
-    """Median ms per frame of the detectors at the new defaults and at the old ones."""
-    new = build(VisionParams(threads=threads, person_model=True))
-    old = build(VisionParams(threads=threads, person_model=False))
-    kitti = [f.image() for f in list(iter_object_frames(data_root() / "kitti" / "object"))[:4]]
-    out: dict[str, object] = {"new": new.model_name, "old": old.model_name}
-    for name, images in (("kitti_1242x375", kitti), ("photos", photos)):
-        ours, base = timed(new.detect, old.detect, images, n)
-        out[name] = {"new_p50_ms": round(float(np.median(ours)), 1),
-                     "old_p50_ms": round(float(np.median(base)), 1),
-                     "ratio": round(float(np.median(ours) / np.median(base)), 2)}
+    """Median ms per frame of the vision stage's detectors at the defaults (the COCO model
+    with tiles, then the person model on LiDAR-guided crops: ``guided_crops``) against the
+    old defaults (the COCO model alone), and of the person model on whole frames against the
+    COCO model alone, on KITTI's wide frames (and the photos, which have no LiDAR: no
+    crops), calls interleaved."""
+    new_p = VisionParams(threads=threads)
+    old_p = VisionParams(threads=threads, crops=False)
+    whole_p = VisionParams(threads=threads, person_model=True, crops=False)
+    new, old, whole = build(new_p), build(old_p), build(whole_p)
+    kitti = kitti_guided()
+    crops: list[float] = []
+
+    def with_crops(f: tuple[np.ndarray, Clusters, Calibration]) -> object:
+        found, windows = guided_crops(new, new_p, f[0], new.detect(f[0]), f[1], f[2])
+        crops.append(len(windows))
+        return found
+
+    def crops_only(f: tuple[np.ndarray, Clusters, Calibration]) -> object:
+        return guided_crops(new, new_p, f[0], [], f[1], f[2])
+
+    out: dict[str, object] = {"new": new.model_name, "old": old.model_name, "kitti_frames": len(kitti)}
+    ours, base = timed(with_crops, lambda f: old.detect(f[0]), kitti, n)  # type: ignore[arg-type]
+    crop_ms, _ = timed(crops_only, lambda f: None, kitti, n)  # type: ignore[arg-type]
+    out["kitti_1242x375"] = {"new_p50_ms": round(float(np.median(ours)), 1),
+                             "old_p50_ms": round(float(np.median(base)), 1),
+                             "ratio": round(float(np.median(ours) / np.median(base)), 2),
+                             "crops_p50_ms": round(float(np.median(crop_ms)), 1),
+                             "crops_per_frame": round(float(np.mean(crops)), 1) if crops else 0.0}
+    images = [f[0] for f in kitti]
+    for name, imgs in (("person_model_whole_kitti", images), ("person_model_whole_photos", photos)):
+        w, b = timed(whole.detect, old.detect, imgs, n)
+        out[name] = {"whole_p50_ms": round(float(np.median(w)), 1),
+                     "old_p50_ms": round(float(np.median(b)), 1),
+                     "ratio": round(float(np.median(w) / np.median(b)), 2)}
     return out
 
 

@@ -58,15 +58,16 @@ class FusionParams(BaseModel):
     frustum_search: bool = Field(
         default=False,
         description="a camera person box no cluster explains is searched in the raw scan for a "
-                    "person-shaped group (services/fusion/frustum.py); off: on KITTI it found no "
-                    "person more and added one false one (docs/benchmarks.md)")
+                    "person-shaped group (services/fusion/frustum.py); off until its live cost is "
+                    "measured (docs/benchmarks.md: with the crops and frustum_rematch, +1 fused person "
+                    "on kitti/more)")
     frustum_core: float = Field(
         default=0.6, gt=0, le=1,
         description="the search takes the points in this central share of the box's columns")
     frustum_rematch: bool = Field(
         default=False,
-        description="also search for a person box matched to a cluster of no person's size (measured: "
-                    "loses a pedestrian of a merged pair on kitti/more)")
+        description="also search for a person box matched to a cluster of no person's size or "
+                    "frustum_wide times its width, only inside that cluster")
     frustum_wide: float = Field(
         default=1.8, gt=1,
         description="with frustum_rematch, also a cluster whose image box is this many times wider than "

@@ -327,6 +327,7 @@ class Fusion:
         of_det = {j: i for i, (j, _) in by_cluster.items()}
         ground = assoc.plane_in(clusters.ground, np.eye(4)) if clusters.ground is not None else None
         out = []
+        uv: np.ndarray | None = None  # the scan projected once, at the first search
         for j, (d, box) in enumerate(yolo):
             if d.role != "victim":
                 continue
@@ -345,7 +346,9 @@ class Fusion:
             if i is not None:  # a part of the too-big cluster it had taken, or nothing
                 k = clusters.clusters[i]
                 within = (np.asarray(k.obb_center, dtype=np.float64), max(k.obb_size[:2]) / 2.0 + 0.3)
-            c = frustum.search(points, _box2d(box), calib.P, t_cam, ground, self.params, within)
+            if uv is None:
+                uv = frustum.project(points, calib.P, t_cam, self.params.min_depth)
+            c = frustum.search(points, _box2d(box), calib.P, t_cam, ground, self.params, within, uv)
             if c is None:
                 continue
             self.count("frustum_found")

@@ -24,23 +24,37 @@ from services.fusion.shapes import classify_all
 PERSON_SHAPES = ("person", "person_lying", "cyclist")
 
 
-def in_frustum(points: np.ndarray, box: tuple[float, float, float, float], P: np.ndarray,
-               t_cam: np.ndarray, core: float = 0.6, min_depth: float = 0.1) -> np.ndarray:
-    """Mask of the points (N×3, any frame; ``t_cam`` maps it to the camera) in front of the
-    camera that project into the box's central ``core`` share of columns (the box's edges
-    hold the background) and its rows."""
+def project(points: np.ndarray, P: np.ndarray, t_cam: np.ndarray, min_depth: float = 0.1
+            ) -> np.ndarray:
+    """N×2 pixel (u, v) of the points (N×3, any frame; ``t_cam`` maps it to the camera); NaN
+    for points nearer than ``min_depth`` or behind the camera. Once per scan: every box of
+    the frame is then a comparison."""
     if len(points) == 0:
-        return np.zeros(0, dtype=bool)
+        return np.zeros((0, 2))
     cam = points[:, :3] @ t_cam[:3, :3].T + t_cam[:3, 3]
-    front = cam[:, 2] >= min_depth
     uvw = cam @ P[:, :3].T + P[:, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = uvw[:, 0] / uvw[:, 2]
-        v = uvw[:, 1] / uvw[:, 2]
+        uv = uvw[:, :2] / uvw[:, 2:3]
+    uv[cam[:, 2] < min_depth] = np.nan
+    return uv
+
+
+def in_frustum(points: np.ndarray, box: tuple[float, float, float, float], P: np.ndarray,
+               t_cam: np.ndarray, core: float = 0.6, min_depth: float = 0.1,
+               uv: np.ndarray | None = None) -> np.ndarray:
+    """Mask of the points (N×3, any frame; ``t_cam`` maps it to the camera) in front of the
+    camera that project into the box's central ``core`` share of columns (the box's edges
+    hold the background) and its rows; ``uv``: their pixels from :func:`project`, if known."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    if uv is None:
+        uv = project(points, P, t_cam, min_depth)
     x1, y1, x2, y2 = box
     half = (x2 - x1) * core / 2.0
     cx = (x1 + x2) / 2.0
-    return front & (u >= cx - half) & (u <= cx + half) & (v >= y1) & (v <= y2)
+    u, v = uv[:, 0], uv[:, 1]
+    with np.errstate(invalid="ignore"):
+        return (u >= cx - half) & (u <= cx + half) & (v >= y1) & (v <= y2)
 
 
 def depth_groups(ranges: np.ndarray, gap: float) -> list[np.ndarray]:
@@ -87,14 +101,16 @@ def as_cluster(points: np.ndarray, heights: np.ndarray, cid: int = 0) -> Cluster
 
 def search(points: np.ndarray, box: tuple[float, float, float, float], P: np.ndarray,
            t_cam: np.ndarray, ground: tuple[np.ndarray, float] | None, params: FusionParams,
-           within: tuple[np.ndarray, float] | None = None) -> Cluster | None:
+           within: tuple[np.ndarray, float] | None = None, uv: np.ndarray | None = None,
+           ) -> Cluster | None:
     """The person-shaped group of points (N×3, the ground plane's frame) behind a camera
     person box, as a Cluster (that frame), or None. Points within ``frustum_min_height``
     of the ground are left out (with a ground plane); groups are split along the ray at
     ``frustum_gap``; the nearest one the shapes classify as a person (standing, lying,
     cyclist) wins; with ``within`` (a centre and a radius, bird's eye) only a group whose
-    centre lies there (inside the too-big cluster the box was matched to)."""
-    mask = in_frustum(points, box, P, t_cam, params.frustum_core, params.min_depth)
+    centre lies there (inside the too-big cluster the box was matched to). ``uv``: the
+    points' pixels from :func:`project`, done once for all boxes of the scan."""
+    mask = in_frustum(points, box, P, t_cam, params.frustum_core, params.min_depth, uv)
     pts = points[mask, :3].astype(np.float64)
     if ground is not None:
         n, d = ground

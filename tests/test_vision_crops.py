@@ -264,4 +264,4 @@ def test_a_crops_person_counts_only_where_a_guiding_cluster_stands() -> None:
     calib = calibration()
     clusters = [cluster(20.0, 0.0), cluster(20.5, 0.1, cid=1)]  # the second inside the first's crop
     windows, boxes = crop_plan(clusters, calib, "base")
-    assert len(windows) == 1 and len(boxes) == 2  # both guide the one crop
+    assert len(windows) == 1 and len(boxes) == 2  # both confirm what the one crop finds

@@ -132,8 +132,9 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
               size_margin: float = 0.15, min_points: int = 10,
               seen: Sequence[tuple[float, float, float, float]] = (), seen_cover: float = 0.8,
               ) -> tuple[list[tuple[int, int, int, int]], np.ndarray]:
-    """The image windows (x, y, side, side) to detect again, and the image boxes (K×4) of the
-    clusters that chose them: one window per person-sized cluster
+    """The image windows (x, y, side, side) to detect again, and the image boxes (K×4) of
+    every person-sized cluster in view (what a crop's person must stand on,
+    :func:`agrees`): one window per person-sized cluster
     (:func:`person_sized`) in view whose projected box is at most ``max_box`` px tall
     (a bigger person the whole-frame pass sees at scale) and is not ``seen_cover`` covered
     by one of the boxes ``seen`` (what the whole-frame pass already found there); best
@@ -151,23 +152,22 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
     # the farthest first: the near ones are big enough for the whole-frame pass
     order = sorted(np.flatnonzero(ok), key=lambda i: (-round(float(fit[i]), 2), -clusters[int(i)].range))
     out: list[tuple[int, int, int, int]] = []
-    guides: list[int] = []
     for i in order:
         win = square_window(boxes[i], margin, min_side, calib.image_width, calib.image_height)
         if any(_inside(win, other) >= 0.8 for other in out):
-            guides.append(int(i))  # a crop already holds it, at that crop's scale
-            continue
+            continue  # a crop already holds it, at that crop's scale
+        out.append(win)
         if len(out) >= max_crops:
             break
-        out.append(win)
-        guides.append(int(i))
-    return out, boxes[guides].reshape(-1, 4)
+    # every person-sized cluster in view confirms a person found on it, whichever crop saw it
+    guide = person_sized(clusters, size_margin, min_points) & visible
+    return out, boxes[guide].reshape(-1, 4)
 
 
 def agrees(found: Sequence[Detection], guides: np.ndarray, grow: float = 0.0) -> list[Detection]:
-    """The crop boxes whose centre lies inside the image box of a cluster that guided the
-    crops (grown by ``grow`` of its size each side): the LiDAR says something person-sized
-    stands there; a box beside it is the person model's alone (measured: its false person
+    """The crop boxes whose centre lies inside the image box of a person-sized cluster
+    (``guides``, grown by ``grow`` of its size each side): the LiDAR says something
+    person-sized stands there; a box beside it is the person model's alone (measured: its false person
     on the collapsed ceiling's debris, which took two obstacles' clusters)."""
     if not found or not len(guides):
         return []

@@ -58,9 +58,8 @@ class FusionParams(BaseModel):
     frustum_search: bool = Field(
         default=False,
         description="a camera person box no cluster explains is searched in the raw scan for a "
-                    "person-shaped group (services/fusion/frustum.py); off until its live cost is "
-                    "measured (docs/benchmarks.md: with the crops and frustum_rematch, +1 fused person "
-                    "on kitti/more)")
+                    "person-shaped group (services/fusion/frustum.py); off: no KITTI gain since the "
+                    "LiDAR splits people standing together, live cost unmeasured (docs/benchmarks.md)")
     frustum_core: float = Field(
         default=0.6, gt=0, le=1,
         description="the search takes the points in this central share of the box's columns")

@@ -58,8 +58,8 @@ class VisionParams(BaseModel):
         default=0.8, gt=0, le=1, description="a cluster's image box this much inside a box is covered")
     crop_agree: float | None = Field(
         default=0.0, ge=0,
-        description="a crop's person counts only with its centre inside a guiding cluster's image box "
-                    "grown by this share of it each side (none: every box of the crop)")
+        description="a crop's person counts only with its centre inside a person-sized cluster's image "
+                    "box grown by this share of it each side (none: every box of the crop)")
     crop_size_margin: float = Field(
         default=0.15, ge=0, le=1, description="the person size ranges are widened this much, m")
     crop_min_points: int = Field(default=10, ge=1, description="clusters with fewer points are not cropped")

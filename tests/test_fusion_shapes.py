@@ -76,13 +76,3 @@ def test_a_lying_shape_far_away_or_as_thin_as_a_kerb_is_no_body() -> None:
     assert classify(far, p).label != "person_lying"
     kerb = cluster(4.0, 0.0, size=(1.7, 0.1, 0.3), profile=SIDE)
     assert classify(kerb, p).label != "person_lying"
-
-
-def test_a_top_at_the_edge_is_no_standing_person_a_flat_or_central_one_may_be() -> None:
-    p = FusionParams()
-    post = cluster(6.0, 0.0, size=(0.5, 0.3, 1.5), profile=(1.0, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4, 1.6))
-    person = cluster(6.0, 0.0, size=(0.5, 0.3, 1.7), profile=(1.2, 1.35, 1.5, 1.7, 1.68, 1.45, 1.3, 1.1))
-    shoulders = cluster(6.0, 0.0, size=(0.5, 0.3, 1.5), profile=(1.48, 1.5, 1.5, 1.5, 1.5, 1.5, 1.5, 1.49))
-    assert classify(post, p).label != "person"
-    assert classify(person, p).label == "person"
-    assert classify(shoulders, p).label == "person"

@@ -80,10 +80,6 @@ class FusionParams(BaseModel):
     person_min_height: float = Field(default=0.9, gt=0, description="standing person, m")
     person_max_height: float = Field(default=2.1, gt=0, description="standing person, m")
     person_max_footprint: float = Field(default=1.2, gt=0, description="standing: longest side, m")
-    person_edge_top: float = Field(
-        default=0.05, ge=0,
-        description="standing: no person if an end slice of the height profile comes this near the top "
-                    "(a head is above the middle of a body, not at its edge), m")
     lying_max_height: float = Field(
         default=0.4, gt=0,
         description="lying person: top above floor (on the back ~0.25, on the side ~0.45 in the margin), m",

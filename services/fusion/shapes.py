@@ -21,11 +21,6 @@ never a person.
 The person ranges come from :class:`FusionParams` (standing, lying); vehicle and cyclist
 ranges are road-user sizes (KITTI's classes), used for labelling and the KITTI evaluation.
 
-A standing person's top is the head, above the middle of the body: a cluster of a
-person's size whose height profile reaches its top at an end slice (a post with a slanted
-tip, the end of a hedge, a car's corner) is none (:func:`top_at_edge`; the head-shoulder
-profile of Navarro-Serment et al. 2010, reduced to its simplest test).
-
 Size alone cannot tell a knocked-over locker from a person lying on the side: both are
 ~1.8 m long and ~0.45 m high. The cluster's height profile (:attr:`Cluster.height_profile`,
 the highest return in equal slices along its length) can: a box has the same top all
@@ -120,21 +115,6 @@ def top_flatness(profile: np.ndarray) -> np.ndarray:
         return at_top.sum(axis=1) / seen.sum(axis=1)
 
 
-def top_at_edge(profile: np.ndarray, tolerance: float) -> np.ndarray:
-    """Per cluster, 1.0 if the first or the last slice of its profile comes within
-    ``tolerance`` of its top and every slice between stays lower (a post's slanted tip, a
-    hedge's end, a car's edge; a standing person's head is above the middle of the body,
-    and a flat top, shoulders under a missed head, says nothing), else 0.0; 0.0 with fewer
-    than three slices with returns (no profile to judge)."""
-    seen = (profile > 0).sum(axis=1)
-    if profile.shape[1] < 3:
-        return np.zeros(len(profile))
-    top = profile.max(axis=1)
-    ends = np.maximum(profile[:, 0], profile[:, -1])
-    middle = profile[:, 1:-1].max(axis=1)
-    return ((seen >= 3) & (ends >= top - tolerance) & (middle < top - tolerance)).astype(np.float64)
-
-
 def box_likeness(profile: np.ndarray) -> np.ndarray:
     """0..1 per cluster: how much its profile says "a box lying there, not a body": a flat
     top higher than a body on its back reaches (module constants); 0 without a profile."""
@@ -176,8 +156,6 @@ def classify_all(clusters: Sequence[Cluster], params: FusionParams,
         for k in labels
     ], axis=1)
     extent = np.array([c.obb_size[2] for c in clusters], dtype=np.float64)
-    if "person" in labels:  # a standing body's top is its head, above its middle
-        scores[:, labels.index("person")] *= 1.0 - top_at_edge(profiles(clusters), params.person_edge_top)
     if "person_lying" in labels:  # a flat-topped box is no body lying on its side
         k = labels.index("person_lying")
         scores[:, k] *= 1.0 - box_likeness(profiles(clusters))

@@ -218,15 +218,7 @@ def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labe
         return labels
     n = int(labels.max()) + 1
     lab = labels[keep]
-    top = np.full(n, -np.inf)
-    bottom = np.full(n, np.inf)
-    np.maximum.at(top, lab, heights[keep])
-    np.minimum.at(bottom, lab, heights[keep])
-    lo = np.full((n, 2), np.inf)
-    hi = np.full((n, 2), -np.inf)
-    for k in range(2):
-        np.minimum.at(lo[:, k], lab, xyz[keep, k])
-        np.maximum.at(hi[:, k], lab, xyz[keep, k])
+    bottom, top, lo, hi = _extents(lab, heights[keep], xyz[keep], n)
     diag = np.hypot(*(hi - lo).T)
     mass = np.bincount(lab, weights[keep], n)  # a cut leaves people_min_points each side
     cand = np.flatnonzero((top >= p.people_min_top) & (top <= p.people_max_top)
@@ -320,15 +312,7 @@ def occluded_below(xyz: np.ndarray, heights: np.ndarray, labels: np.ndarray, sol
     if n == 0:
         return out
     lab = labels[keep]
-    bottom = np.full(n, np.inf)
-    top = np.full(n, -np.inf)
-    np.minimum.at(bottom, lab, heights[keep])
-    np.maximum.at(top, lab, heights[keep])
-    lo = np.full((n, 2), np.inf)
-    hi = np.full((n, 2), -np.inf)
-    for k in range(2):
-        np.minimum.at(lo[:, k], lab, xyz[keep, k])
-        np.maximum.at(hi[:, k], lab, xyz[keep, k])
+    bottom, top, lo, hi = _extents(lab, heights[keep], xyz[keep], n)
     # only what could be a person's upper body: no taller, no wider than one
     cand = np.flatnonzero((bottom >= p.occluder_min_bottom) & (top <= p.people_max_top)
                           & (np.hypot(*(hi - lo).T) <= p.people_max_piece * np.sqrt(2.0)))
@@ -363,3 +347,19 @@ def occluded_below(xyz: np.ndarray, heights: np.ndarray, labels: np.ndarray, sol
                   & (elev[o] >= low - window))
         out[c] = int(hidden.sum()) >= p.occluder_min_points
     return out
+
+
+def _extents(lab: np.ndarray, heights: np.ndarray, xyz: np.ndarray, n: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per label of ``n``: lowest and highest height above the ground, and the ground-plan
+    box's low and high corners (n×2)."""
+    bottom = np.full(n, np.inf)
+    top = np.full(n, -np.inf)
+    np.minimum.at(bottom, lab, heights)
+    np.maximum.at(top, lab, heights)
+    lo = np.full((n, 2), np.inf)
+    hi = np.full((n, 2), -np.inf)
+    for k in range(2):
+        np.minimum.at(lo[:, k], lab, xyz[:, k])
+        np.maximum.at(hi[:, k], lab, xyz[:, k])
+    return bottom, top, lo, hi

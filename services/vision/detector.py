@@ -377,20 +377,12 @@ class Detector:
             blobs.append(to_blob(net_img))
             boxes_lb.append(lb)
         outs = self.session.run(None, {self.input_name: np.concatenate(blobs)})
-        all_boxes, all_scores, all_ids = [], [], []
-        for k, ((x, y, ww, hh), lb) in enumerate(zip(windows, boxes_lb, strict=True)):
+        per_window = []
+        for k, lb in enumerate(boxes_lb):
             boxes, scores = decode_output(self.layout, [o[k : k + 1] for o in outs], len(self.names),
                                           self.anchors, self.input_hw)
-            boxes, best, ids = select(lb.to_image(boxes), scores, self.thresholds)
-            ok = _inside_tile(boxes, ww, hh, x > 0, y > 0, x + ww < w, y + hh < h)
-            boxes, best, ids = boxes[ok], best[ok], ids[ok]
-            boxes[:, [0, 2]] += x
-            boxes[:, [1, 3]] += y
-            all_boxes.append(boxes)
-            all_scores.append(best)
-            all_ids.append(ids)
-        return self._finish(np.concatenate(all_boxes), np.concatenate(all_scores),
-                            np.concatenate(all_ids), w, h)
+            per_window.append(select(lb.to_image(boxes), scores, self.thresholds))
+        return self._merge(per_window, windows, w, h)
 
     def _finish(self, boxes: np.ndarray, scores: np.ndarray, ids: np.ndarray, w: int, h: int
                 ) -> list[Detection]:
@@ -412,10 +404,17 @@ class Detector:
     def detect(self, image_bgr: np.ndarray) -> list[Detection]:
         """Detections in image pixels, merged over all passes, best first."""
         h, w = image_bgr.shape[:2]
+        windows = self.passes(w, h)
+        per_window = [select(*self.infer(image_bgr[y : y + hh, x : x + ww]), self.thresholds)
+                      for x, y, ww, hh in windows]
+        return self._merge(per_window, windows, w, h)
+
+    def _merge(self, per_window: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+               windows: Sequence[tuple[int, int, int, int]], w: int, h: int) -> list[Detection]:
+        """Each window's selected (boxes, scores, ids) in full-image pixels, without the boxes
+        a window edge inside the image cuts, then NMS over all."""
         all_boxes, all_scores, all_ids = [], [], []
-        for x, y, ww, hh in self.passes(w, h):
-            boxes, scores = self.infer(image_bgr[y : y + hh, x : x + ww])
-            boxes, best, ids = select(boxes, scores, self.thresholds)
+        for (boxes, best, ids), (x, y, ww, hh) in zip(per_window, windows, strict=True):
             if (ww, hh) != (w, h):
                 ok = _inside_tile(boxes, ww, hh, x > 0, y > 0, x + ww < w, y + hh < h)
                 boxes, best, ids = boxes[ok], best[ok], ids[ok]

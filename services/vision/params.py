@@ -51,7 +51,8 @@ class VisionParams(BaseModel):
     crop_max_box: float = Field(
         default=150.0, gt=0,
         description="clusters whose image box is taller are left to the whole-frame pass, px")
-    crop_max: int = Field(default=10, ge=1, le=64, description="crops per frame at most (best size fit first)")
+    crop_max: int = Field(default=10, ge=1, le=64,
+                          description="crops per frame at most (best size fit first)")
     crop_skip_seen: bool = Field(
         default=True, description="no crop for a cluster a whole-frame box already covers")
     crop_seen_cover: float = Field(

@@ -32,7 +32,7 @@ from services.vision.params import VisionParams
 from services.vision.persons import Detectors
 from services.vision.pipeline import ClusterBuffer, guided_crops
 from tests.test_fusion_support import H, W, calibration, cluster, image_box
-from tests.test_vision_persons import tiny_yolov8
+from tests.test_vision_persons import tiny_yolov8, yolov8_graph
 
 
 def test_every_person_or_cyclist_shape_of_the_fusion_is_person_sized() -> None:
@@ -153,24 +153,10 @@ def test_the_crops_of_a_frame_run_as_one_batch_and_map_back_to_full_image_pixels
 def batch_one_yolov8(side: int = 64) -> bytes:
     """A static export's constants with batch 1 baked into its reshapes: out = anchors·strides
     + the image's mean, reshaped to 1×2×N."""
-    points, strides = yolov8.anchor_grid(side, side)
-    n = points.shape[2]
-    nodes = [
+    return yolov8_graph(side, [
         helper.make_node("ReduceMean", ["x"], ["m"], axes=[1, 2, 3], keepdims=1),  # 1×1×1×1
         helper.make_node("Reshape", ["m", "one"], ["m3"]),  # 1×1×1
-        helper.make_node("Mul", ["anchors", "strides"], ["a"]),  # 1×2×N
-        helper.make_node("Add", ["a", "m3"], ["y0"]),
-        helper.make_node("Reshape", ["y0", "shape"], ["y"]),
-    ]
-    inits = [numpy_helper.from_array(points, "anchors"), numpy_helper.from_array(strides, "strides"),
-             numpy_helper.from_array(np.array([1, 1, 1], dtype=np.int64), "one"),
-             numpy_helper.from_array(np.array([1, 2, n], dtype=np.int64), "shape")]
-    graph = helper.make_graph(
-        nodes, "tiny", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, side, side])],
-        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, n])], inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    return bytes(model.SerializeToString())
+    ], "m3", [numpy_helper.from_array(np.array([1, 1, 1], dtype=np.int64), "one")])
 
 
 def test_a_static_yolov8_export_with_a_free_batch_gives_each_image_what_it_gives_alone() -> None:

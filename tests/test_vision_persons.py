@@ -4,6 +4,7 @@ COCO model's persons giving way, and the installed model on real photos of peopl
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -21,26 +22,32 @@ from services.vision.persons import Detectors, PersonModel, build
 from tests.helpers import CI
 
 
-def tiny_yolov8(side: int = 64) -> bytes:
-    """A graph holding YOLOv8's baked constants: out = pooled input + anchors·strides, and a
-    reshape to N; N = cells of the three strides at ``side``×``side``."""
+def yolov8_graph(side: int, head: list[Any], mean: str, extra: list[Any] | None = None) -> bytes:
+    """A graph holding YOLOv8's baked constants: out = ``mean`` (what the ``head`` nodes make
+    of the input) + anchors·strides, reshaped to 1×2×N; N = cells of the three strides at
+    ``side``×``side``; ``extra``: the head's own initializers."""
     points, strides = yolov8.anchor_grid(side, side)
     n = points.shape[2]
-    nodes = [
-        helper.make_node("AveragePool", ["x"], ["p"], kernel_shape=[32, 32], strides=[32, 32]),
-        helper.make_node("ReduceMean", ["p"], ["m"], axes=[1, 2, 3], keepdims=0),  # 1
-        helper.make_node("Mul", ["anchors", "strides"], ["a"]),  # 1×2×N
-        helper.make_node("Add", ["a", "m"], ["y0"]),
-        helper.make_node("Reshape", ["y0", "shape"], ["y"]),
-    ]
+    nodes = [*head,
+             helper.make_node("Mul", ["anchors", "strides"], ["a"]),  # 1×2×N
+             helper.make_node("Add", ["a", mean], ["y0"]),
+             helper.make_node("Reshape", ["y0", "shape"], ["y"])]
     inits = [numpy_helper.from_array(points, "anchors"), numpy_helper.from_array(strides, "strides"),
-             numpy_helper.from_array(np.array([1, 2, n], dtype=np.int64), "shape")]
+             *(extra or []), numpy_helper.from_array(np.array([1, 2, n], dtype=np.int64), "shape")]
     graph = helper.make_graph(
         nodes, "tiny", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, side, side])],
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, n])], inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     return bytes(model.SerializeToString())
+
+
+def tiny_yolov8(side: int = 64) -> bytes:
+    """out = pooled input + anchors·strides (see :func:`yolov8_graph`)."""
+    return yolov8_graph(side, [
+        helper.make_node("AveragePool", ["x"], ["p"], kernel_shape=[32, 32], strides=[32, 32]),
+        helper.make_node("ReduceMean", ["p"], ["m"], axes=[1, 2, 3], keepdims=0),  # 1
+    ], "m")
 
 
 def run(model: bytes, h: int, w: int) -> np.ndarray:

@@ -168,6 +168,9 @@ def test_a_car_or_cyclist_under_a_ceiling_is_an_obstacle_with_its_size() -> None
     assert outdoors is not None and outdoors.objects[0].label == "vehicle"
     assert not sees_ceiling(scan3d(1.0, [car]), fusion.params)
     assert sees_ceiling(scan3d(1.1, [car, ring]), fusion.params)
+    # the top beam grazing a sign 14 m away, 2.1° above the sensor's horizon: no roof
+    sign = cluster(14.0, 0.0, size=(3.0, 0.3, 0.05), z0=0.5, cid=3, height=2.35)
+    assert not sees_ceiling(scan3d(1.0, [car, sign]), fusion.params)
     reports = []
     need = fusion.params.ceiling_min_scans  # one overhead branch or sign is no roof
     for k in range(need + 3):

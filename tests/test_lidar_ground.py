@@ -10,7 +10,7 @@ import pytest
 
 from common.datasets.kitti import iter_object_frames
 from evaluation.lidar import MAX_GROUND_ANGLE_DEG, MAX_GROUND_HEIGHT_M, check_ground
-from services.lidar.ground import envelope
+from services.lidar.ground import envelope, find_ceiling
 from services.lidar.params import LidarParams
 from services.lidar.pipeline import process
 from tests.lidar_scenes import Box, Scene, scan
@@ -83,3 +83,30 @@ def test_ground_agrees_with_kitti_road_planes(data: Path) -> None:
         assert check.angle_deg is not None and check.height_m is not None, frame.name
         assert check.angle_deg <= MAX_GROUND_ANGLE_DEG, (frame.name, check)
         assert abs(check.height_m) <= MAX_GROUND_HEIGHT_M, (frame.name, check)
+
+
+def test_a_street_has_no_ceiling(data: Path) -> None:
+    """KITTI's top beam (+2°) grazing walls and cars fit a 'plane' 0.2–0.6 m above the sensor
+    on 4 of these 28 frames before the elevation test (services/lidar/ground.py)."""
+    for folder in ("object", "more"):
+        for frame in iter_object_frames(data / "kitti" / folder):
+            assert process(frame.points(), LidarParams()).ceiling is None, (folder, frame.name)
+
+
+def test_a_ceiling_seen_only_at_the_horizon_is_no_ceiling() -> None:
+    """A level patch 0.4 m above the sensor and 10–20 m away (seen at 1–2.3°) is no
+    ceiling; the same patch 1.6 m up and 5–10 m away (9–18°) is one."""
+    rng = np.random.default_rng(3)
+
+    def patch(z: float, r0: float, r1: float) -> np.ndarray:
+        r, a = rng.uniform(r0, r1, 4000), rng.uniform(-np.pi, np.pi, 4000)
+        return np.stack([r * np.cos(a), r * np.sin(a), np.full(4000, z)], axis=1)
+
+    kw = dict(cell=0.5, threshold=0.1, iterations=100, max_tilt_deg=15.0, min_inliers=20,
+              min_extent=2.0, seed=0)
+    low, high = patch(0.4, 10.0, 20.0), patch(1.6, 5.0, 10.0)
+    level = np.ones(4000, dtype=bool)
+    assert find_ceiling(low, level, None, min_elevation_deg=0.0, **kw) is not None
+    assert find_ceiling(low, level, None, min_elevation_deg=4.0, **kw) is None
+    fit = find_ceiling(high, level, None, min_elevation_deg=4.0, **kw)
+    assert fit is not None and fit.d == pytest.approx(-1.6, abs=0.02)

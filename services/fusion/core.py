@@ -363,6 +363,13 @@ class Fusion:
             self._searched.append(j)
         return out
 
+    def _sensor_origin(self, clusters: Clusters) -> np.ndarray:
+        """Where the 3D LiDAR is in the clusters' frame (its own frame's origin, or its
+        mount in ``base`` when the calibration gives it)."""
+        if clusters.header.frame_id == "base" and self.calibration is not None:
+            return np.asarray(self.calibration.T_base_lidar3d[:3, 3], dtype=np.float64)
+        return np.zeros(3)
+
     def _indoor_labels(self, obs: list[Observation], clusters: Clusters) -> list[Observation]:
         """Under a ceiling (seen in ``ceiling_min_scans`` scans of the last ``indoor_hold_s``:
         one overhead branch or sign is no roof), a car or a bicycle is a detector's or a size
@@ -370,7 +377,7 @@ class Fusion:
         size), counted in ``outdoor_labels_indoors``."""
         stamp = clusters.header.stamp
         hold = self.params.indoor_hold_s
-        if sees_ceiling(clusters, self.params):
+        if sees_ceiling(clusters, self.params, self._sensor_origin(clusters)):
             self._ceiling_seen.append(stamp)
         while self._ceiling_seen and not 0.0 <= stamp - self._ceiling_seen[0] <= hold:
             self._ceiling_seen.popleft()
@@ -637,18 +644,27 @@ class Fusion:
         return FrameResult(openings=Openings(header=header, openings=out), reports=reports)
 
 
-def sees_ceiling(clusters: Clusters, params: FusionParams) -> bool:
+def sees_ceiling(clusters: Clusters, params: FusionParams, sensor: np.ndarray | None = None) -> bool:
     """Whether the scan shows a ceiling: the lidar stage's ceiling plane, or a ring of
     returns overhead (a cluster at least ``ceiling_min_height`` above the ground, no thicker
-    than ``ceiling_ring_max_extent`` and ``ceiling_ring_min_length`` long). A low-cost
+    than ``ceiling_ring_max_extent``, ``ceiling_ring_min_length`` long, and seen from the
+    ``sensor`` at least ``ceiling_min_elevation_deg`` above its horizon). A low-cost
     LiDAR's top ring sweeps a corridor's ceiling as one arc, too narrow to fit a plane to
-    (measured on the synthetic site: no ceiling plane in any of 385 scans, a ring in 323)."""
+    (measured on the synthetic site: no ceiling plane in any of 385 scans, a ring in 323).
+    The elevation keeps out a top beam grazing a sign or a branch far off: on KITTI (+2°
+    top beam) such rings lie at 1–2.5°, the synthetic site's ceiling rings at 4.8–14.6°."""
     if clusters.ceiling is not None:
         return True
-    return any(c.height - c.obb_size[2] >= params.ceiling_min_height
-               and c.obb_size[2] <= params.ceiling_ring_max_extent
-               and max(c.obb_size[0], c.obb_size[1]) >= params.ceiling_ring_min_length
-               for c in clusters.clusters)
+    origin = np.zeros(3) if sensor is None else sensor
+    min_tan = math.tan(math.radians(params.ceiling_min_elevation_deg))
+    for c in clusters.clusters:
+        if (c.height - c.obb_size[2] >= params.ceiling_min_height
+                and c.obb_size[2] <= params.ceiling_ring_max_extent
+                and max(c.obb_size[0], c.obb_size[1]) >= params.ceiling_ring_min_length):
+            rise = c.obb_center[2] - origin[2]
+            if rise >= min_tan * math.hypot(c.obb_center[0] - origin[0], c.obb_center[1] - origin[1]):
+                return True
+    return False
 
 
 def _box2d(box: np.ndarray | Sequence[float]) -> tuple[float, float, float, float]:

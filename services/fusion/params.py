@@ -239,6 +239,9 @@ class FusionParams(BaseModel):
         default=0.15, gt=0, description="a ceiling ring is no thicker than this (vertically), m")
     ceiling_ring_min_length: float = Field(
         default=1.5, gt=0, description="a ceiling ring is at least this long, m")
+    ceiling_min_elevation_deg: float = Field(
+        default=4.0, ge=0, lt=90,
+        description="a ceiling ring is seen at least this far above the LiDAR's horizon, deg")
     ceiling_min_scans: int = Field(
         default=3, ge=1, description="indoors once this many scans within indoor_hold_s saw a ceiling")
     indoor_hold_s: float = Field(

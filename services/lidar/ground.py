@@ -190,16 +190,21 @@ def find_ceiling(
     max_tilt_deg: float,
     min_inliers: int,
     min_extent: float,
+    min_elevation_deg: float,
     seed: int,
 ) -> PlaneFit | None:
     """A ceiling: a near-horizontal plane through the highest level points above the sensor.
 
     Outdoors the highest returns are car roofs, treetops and the top beam sweeping walls;
-    three tests keep them out. Only points on level surfaces (``level``, from their
+    four tests keep them out. Only points on level surfaces (``level``, from their
     normals) are candidates; the inliers' largest connected patch must hold
     ``min_inliers`` cells and span ``min_extent`` along both horizontal axes (scattered
     roofs do not join up, a ceiling does); the plane is refit to that patch alone. Where a
-    ground is known the ceiling must also be nearly parallel to it.
+    ground is known the ceiling must also be nearly parallel to it. And it must be overhead:
+    its patch seen (median) at least ``min_elevation_deg`` above the horizon of the points'
+    origin, the sensor. KITTI's top beam (+2°) grazing walls and cars 10–20 m away fits a
+    "plane" 0.2–0.6 m above the sensor at 1–2.5° on 4 of its 28 frames; a corridor's
+    ceiling is met by beams far steeper than that.
     """
     up = np.compress(level & (xyz[:, 2] > 0), xyz, axis=0)
     high = np.take(up, envelope(up, cell, lowest=False), axis=0)
@@ -212,6 +217,9 @@ def find_ceiling(
     on = np.compress(np.abs(fit.height(high)) < threshold, high, axis=0)
     patch = np.compress(_largest_patch(on[:, :2], cell), on, axis=0)
     if len(patch) < min_inliers or (np.ptp(patch[:, :2], axis=0) < min_extent).any():
+        return None
+    elevation = np.degrees(np.arctan2(patch[:, 2], np.hypot(patch[:, 0], patch[:, 1])))
+    if float(np.median(elevation)) < min_elevation_deg:
         return None
     n, d = _lstsq_plane(patch)
     if n[2] < math.cos(math.radians(max_tilt_deg)) or d >= 0:

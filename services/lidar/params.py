@@ -46,6 +46,10 @@ class LidarParams(BaseModel):
     ceiling_min_extent: float = Field(
         default=2.0, ge=0, description="ceiling inliers must span this much in x and in y, m"
     )
+    ceiling_min_elevation_deg: float = Field(
+        default=4.0, ge=0, lt=90,
+        description="a ceiling's inliers are seen this far above the sensor's horizon (median), deg",
+    )
 
     # --- clusters --------------------------------------------------------------------
     obstacle_min_height: float = Field(default=0.1, ge=0, description="above ground, m")

@@ -130,7 +130,8 @@ def process(points: np.ndarray, params: LidarParams | None = None, *,
         ceiling = find_ceiling(
             pts, level, ground, cell=p.plane_cell, threshold=p.plane_threshold,
             iterations=p.plane_iterations, max_tilt_deg=p.plane_max_tilt_deg,
-            min_inliers=p.plane_min_inliers, min_extent=p.ceiling_min_extent, seed=p.seed,
+            min_inliers=p.plane_min_inliers, min_extent=p.ceiling_min_extent,
+            min_elevation_deg=p.ceiling_min_elevation_deg, seed=p.seed,
         )
     if ground is None:
         return _traced(_empty(spec, n_input, n_roi, len(raw),

@@ -19,7 +19,7 @@ import json
 import math
 import sys
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +36,10 @@ from services.fusion.params import FusionParams
 
 #: Evaluated class → COCO labels that detect it.
 DETECTED_BY = {"Pedestrian": ("person",), "Car": ("car", "truck", "bus"), "persons": ("person",)}
-#: Detector settings for KITTI's wide 1242×375 frames: 250 px tiles (each enlarged to the
-#: 416 px input, so a 25 px car becomes 42 px) on top of the whole-frame pass, and a higher
-#: threshold for vehicles than for persons (a missed person costs more than a false one).
+#: Detector settings for KITTI's wide 1242×375 frames, over the service's own: 250 px tiles
+#: (each enlarged to the 416 px input, so a 25 px car becomes 42 px) on top of the
+#: whole-frame pass, and a higher threshold for vehicles than for persons (a missed person
+#: costs more than a false one).
 EVAL_SETTINGS: dict[str, Any] = {
     "tile_size": 250,
     "score_threshold": 0.25,
@@ -210,7 +211,6 @@ def kitti_frames(root: Path, lidar: bool = False) -> Iterable[tuple[Any, ...]]:
 
 def main(argv: list[str] | None = None) -> int:
     """``sarbot eval vision DIR... [--json] [--explain]``."""
-    from services.vision.detector import DetectorConfig
     from services.vision.models import ModelError
     from services.vision.params import VisionParams
     from services.vision.persons import build
@@ -231,11 +231,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     per_folder: dict[str, dict[str, ClassScore]] = {}
     try:
-        config = DetectorConfig(threads=args.threads, **EVAL_SETTINGS)
-        if args.no_tiles:
-            config.tile_aspect = None
         params = VisionParams(threads=args.threads, person_model=args.person_model,
                               crops=not args.no_crops)
+        config = replace(params.detector_config(), **EVAL_SETTINGS)  # the service's, tiles aside
+        if args.no_tiles:
+            config.tile_aspect = None
         detector = build(params, args.model, coco_config=config)
 
         def detect(image: np.ndarray, clusters: Clusters | None = None,

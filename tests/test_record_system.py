@@ -48,7 +48,9 @@ def test_record_replay_record_reproduces_bytes_order_and_timing(
     stop(rec)
     a = messages(first)
     sensors = [m for m in a if m.kind != "Calibration"]
-    assert [m.kind for m in sensors] == ["CompressedImage", "PointCloud"] * 8
+    # each frame's image and scan, from two publishers of one instant, in either order
+    pairs = [{m.kind for m in sensors[k : k + 2]} for k in range(0, len(sensors), 2)]
+    assert pairs == [{"CompressedImage", "PointCloud"}] * 8
     assert [m.key for m in a if m.kind == "Calibration"] == ["sar/r1/calib"]  # asked once, stored
     with first.open("rb") as f:
         summary = make_reader(f).get_summary()
@@ -61,7 +63,9 @@ def test_record_replay_record_reproduces_bytes_order_and_timing(
     replay(procs, router_port, str(first))
     stop(rec)
     b = messages(second)
-    assert [(m.key, m.payload) for m in b] == [(m.key, m.payload) for m in sensors]
+    for key in {m.key for m in sensors}:  # every stream in its order, byte for byte
+        assert [m.payload for m in b if m.key == key] == [m.payload for m in sensors if m.key == key]
+    assert len(b) == len(sensors)
     offsets_a = [(m.log_time - sensors[0].log_time) / 1e9 for m in sensors]
     offsets_b = [(m.log_time - b[0].log_time) / 1e9 for m in b]
     assert offsets_a[-1] > 0.6  # 8 frames at 10 Hz

@@ -9,12 +9,13 @@ import threading
 import time
 from typing import Any
 
+import cv2
 import numpy as np
 import onnx
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from common.messages import Clusters, Detection, Header
+from common.messages import Clusters, CompressedImage, Detection, Header
 from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all
 from services.vision import yolov8
@@ -30,7 +31,7 @@ from services.vision.crops import (
 from services.vision.detector import Detector, DetectorConfig
 from services.vision.params import VisionParams
 from services.vision.persons import Detectors
-from services.vision.pipeline import ClusterBuffer, guided_crops
+from services.vision.pipeline import ClusterBuffer, Vision, guided_crops
 from tests.test_fusion_support import H, W, calibration, cluster, image_box
 from tests.test_vision_persons import tiny_yolov8, yolov8_graph
 
@@ -251,3 +252,38 @@ def test_a_crops_person_counts_only_where_a_guiding_cluster_stands() -> None:
     clusters = [cluster(20.0, 0.0), cluster(20.5, 0.1, cid=1)]  # the second inside the first's crop
     windows, boxes = crop_plan(clusters, calib, "base")
     assert len(windows) == 1 and len(boxes) == 2  # both confirm what the one crop finds
+
+
+class SlowCrops(FakeCrops):
+    """Detectors with no whole-frame box and crops that cost 20 ms each."""
+
+    model_name = "slow"
+    shed = 0
+
+    def detect(self, image: np.ndarray, deadline: float | None = None) -> list[Detection]:
+        return []
+
+    def detect_crops(self, image: np.ndarray, windows: Any) -> list[Detection]:
+        time.sleep(0.02 * len(windows))
+        return super().detect_crops(image, windows)
+
+
+def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
+    ok, jpeg = cv2.imencode(".jpg", np.zeros((H, W, 3), np.uint8))
+    assert ok
+
+    def frame(stamp: float) -> CompressedImage:
+        return CompressedImage(header=Header(stamp=stamp), width=W, height=H, data=jpeg.tobytes())
+
+    def run(budget: float | None, stamp: float) -> tuple[int, bool]:
+        vision.params = VisionParams(frame_budget_ms=budget, floor=False)
+        vision.clusters.add(clusters_at(stamp, [cluster(20.0, y) for y in (-3.0, 0.0, 3.0)]))
+        r = vision.process(frame(stamp), 0)
+        return len(r.detections.crops), r.crops_cut
+
+    vision = Vision(VisionParams(), SlowCrops())  # type: ignore[arg-type]
+    vision.calibration = calibration()
+    assert run(30.0, 1.0) == (3, False)  # the cost of a crop is not known yet: all run
+    windows, cut = run(30.0, 2.0)  # 20 ms a crop: at most one fits in 30 ms
+    assert windows <= 1 and cut
+    assert run(None, 3.0) == (3, False)  # no budget, no cut

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import cv2
@@ -196,3 +197,32 @@ def test_kitti_pedestrian_is_found() -> None:
     people = [d for d in det.detect(img) if d.role == "victim"]
     label = np.array([[712.40, 143.00, 810.73, 307.92]])  # label_2/000000.txt
     assert people and iou_matrix(np.array([people[0].box]), label).max() >= 0.5
+
+
+def test_a_wide_frame_runs_at_its_aspect_for_the_same_work(tmp_path: Path) -> None:
+    det = Detector(installed_model(), DetectorConfig(input_pixels=416 * 416, tile_aspect=None))
+    rows, cols = det.input_for(1242, 375)
+    assert rows % 32 == 0 and cols % 32 == 0
+    assert abs(rows * cols / 416**2 - 1) < 0.1 and abs(cols / rows - 1242 / 375) < 0.3
+    assert det.input_for(416, 416) == (416, 416)
+    square = Detector(installed_model(), DetectorConfig(tile_aspect=None))
+    assert square.input_for(1242, 375) == (416, 416)
+    fixed = Detector(table_model(tmp_path / "v8.onnx", v8_table()), DetectorConfig(input_pixels=10_000))
+    assert fixed.input_for(1242, 375) == (640, 640)  # a fixed input stays as it is
+    img = real_image("kitti", "object", "image_2", "000000.png")
+    people = [d for d in det.detect(img) if d.role == "victim"]
+    label = np.array([[712.40, 143.00, 810.73, 307.92]])  # label_2/000000.txt
+    assert people and iou_matrix(np.array([people[0].box]), label).max() >= 0.5
+
+
+def test_a_deadline_sheds_the_tiles_never_the_whole_frame() -> None:
+    tiled = Detector(installed_model())
+    whole = Detector(installed_model(), DetectorConfig(tile_aspect=None))
+    img = real_image("kitti", "object", "image_2", "000000.png")
+    passes = len(tiled.passes(img.shape[1], img.shape[0]))
+    assert passes > 1
+    late = tiled.detect(img, deadline=time.perf_counter())
+    assert tiled.shed == passes - 1
+    assert [d.box for d in late] == [d.box for d in whole.detect(img)]
+    tiled.detect(img)
+    assert tiled.shed == 0

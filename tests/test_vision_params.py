@@ -20,7 +20,7 @@ def test_defaults_and_detector_config() -> None:
     assert VisionParams().quality == QualityThresholds()
     assert VisionParams(tiling=False, person_threshold=0.3, threads=1).detector_config() == DetectorConfig(
         score_threshold=0.25, class_thresholds={"person": 0.3}, iou_threshold=0.45, threads=1,
-        tile_aspect=None, tile_size=None)
+        tile_aspect=None, tile_size=None, input_pixels=416 * 416)
 
 
 def test_flags_keep_their_names_and_reach_floor_and_quality() -> None:

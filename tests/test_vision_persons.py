@@ -92,7 +92,7 @@ class Fixed:
     def __init__(self, dets: list[Detection]) -> None:
         self.dets, self.model_name, self._name = dets, "fixed", "fixed"
 
-    def detect(self, image: np.ndarray) -> list[Detection]:
+    def detect(self, image: np.ndarray, deadline: float | None = None) -> list[Detection]:
         return list(self.dets)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import ast
 import json
 import math
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -263,6 +264,11 @@ class DetectorConfig:
     threads: int = 2
     #: Network input (height, width); ``None`` uses the model's fixed or recorded size.
     input_size: tuple[int, int] | None = None
+    #: With a model whose input rows and columns are free (a converted Darknet model), the
+    #: whole-frame pass gets an input of about this many pixels at the frame's own aspect
+    #: (multiples of 32) instead of a letterboxed square: KITTI's 1242×375 runs at 224×736
+    #: rather than 126 useful rows of 416×416, for the same work.
+    input_pixels: int | None = None
     #: Add overlapping square tiles when the frame is wider (or taller) than this aspect.
     tile_aspect: float | None = 2.0
     #: Tile side in frame pixels (default: the frame's short side); smaller tiles upscale.
@@ -311,10 +317,12 @@ class Detector:
         distinct = list(dict.fromkeys(self.names))
         self.nms_class = np.array([distinct.index(n) for n in self.names], dtype=np.int64)
         self.input_hw = self._input_size(inp.shape, meta)
+        self.free_shape = len(inp.shape) == 4 and not any(isinstance(d, int) for d in inp.shape[2:])
         self.thresholds = np.array([
             self.config.class_thresholds.get(n, self.config.score_threshold) for n in self.names
         ], dtype=np.float32)
         self.roles = [role_for(n, self.config.roles) for n in self.names]
+        self.shed = 0  # tiles the last detect() left out for its deadline
 
     @staticmethod
     def _guess_layout(
@@ -346,12 +354,23 @@ class Detector:
                     int(value), int(value))
         return 640, 640
 
+    def input_for(self, width: int, height: int) -> tuple[int, int]:
+        """Network input (rows, columns) for a ``width × height`` image: the fixed size, or,
+        with ``input_pixels`` and a model whose input is free, about that many pixels at the
+        image's aspect (each side a multiple of 32, at least 32)."""
+        pixels = self.config.input_pixels
+        if pixels is None or not self.free_shape or self.config.input_size is not None:
+            return self.input_hw
+        rows = math.sqrt(pixels * height / max(1, width))
+        cols = pixels / max(rows, 1.0)
+        return max(32, int(round(rows / 32)) * 32), max(32, int(round(cols / 32)) * 32)
+
     def infer(self, image_bgr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One letterboxed pass: (N×4 xyxy boxes in ``image_bgr`` pixels, N×C class scores)."""
-        net_img, lb = letterbox(image_bgr, self.input_hw)
+        hw = self.input_for(image_bgr.shape[1], image_bgr.shape[0])
+        net_img, lb = letterbox(image_bgr, hw)
         outs = self.session.run(None, {self.input_name: to_blob(net_img)})
-        boxes, scores = decode_output(self.layout, outs, len(self.names), self.anchors,
-                                      self.input_hw)
+        boxes, scores = decode_output(self.layout, outs, len(self.names), self.anchors, hw)
         return lb.to_image(boxes), scores
 
     def passes(self, width: int, height: int) -> list[tuple[int, int, int, int]]:
@@ -401,13 +420,25 @@ class Detector:
             for k in keep
         ]
 
-    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
-        """Detections in image pixels, merged over all passes, best first."""
+    def detect(self, image_bgr: np.ndarray, deadline: float | None = None) -> list[Detection]:
+        """Detections in image pixels, merged over all passes, best first.
+
+        With a ``deadline`` (``time.perf_counter()`` seconds) the whole-frame pass always
+        runs and each tile only while the previous pass's time still fits before it: a
+        real-time frame sheds tiles rather than arriving late. :attr:`shed` counts the
+        tiles the last call left out."""
         h, w = image_bgr.shape[:2]
         windows = self.passes(w, h)
-        per_window = [select(*self.infer(image_bgr[y : y + hh, x : x + ww]), self.thresholds)
-                      for x, y, ww, hh in windows]
-        return self._merge(per_window, windows, w, h)
+        per_window: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        last = 0.0
+        for x, y, ww, hh in windows:
+            t0 = time.perf_counter()
+            if deadline is not None and per_window and t0 + last > deadline:
+                break
+            per_window.append(select(*self.infer(image_bgr[y : y + hh, x : x + ww]), self.thresholds))
+            last = time.perf_counter() - t0
+        self.shed = len(windows) - len(per_window)
+        return self._merge(per_window, windows[: len(per_window)], w, h)
 
     def _merge(self, per_window: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
                windows: Sequence[tuple[int, int, int, int]], w: int, h: int) -> list[Detection]:

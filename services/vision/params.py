@@ -21,11 +21,24 @@ class VisionParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    threads: int = Field(default=2, ge=1, le=64, description="onnxruntime intra-op threads")
+    threads: int = Field(
+        default=1, ge=1, le=64,
+        description="onnxruntime intra-op threads (1: beside the lidar and fusion services on "
+                    "2 cores a second thread only contends; bench/pipeline.py frame p50 226 → 114 ms)")
+    frame_budget_ms: float | None = Field(
+        default=100.0, gt=0,
+        description="a frame's time in the service (a 10 Hz camera's period): tiles and crops that "
+                    "would end past it are shed and counted; none: every pass always runs, ms")
+    input_pixels: int | None = Field(
+        default=416 * 416, ge=32 * 32,
+        description="the COCO model's whole-frame input holds about this many pixels at the "
+                    "frame's aspect (multiples of 32) instead of a letterboxed square; none: square")
     score_threshold: float = Field(default=0.25, ge=0, le=1, description="detection score")
     person_threshold: float = Field(default=0.25, ge=0, le=1, description="score for persons")
     iou_threshold: float = Field(default=0.45, gt=0, le=1, description="NMS IoU")
-    tiling: bool = Field(default=True, description="add square tiles on wide frames")
+    tiling: bool = Field(
+        default=True,
+        description="add square tiles on wide frames (5 more passes on KITTI; within frame_budget_ms)")
     tile_aspect: float = Field(default=2.0, ge=1, description="tile frames wider than this")
     tile_size: int | None = Field(default=None, ge=32, description="tile side in pixels")
     person_model: bool = Field(
@@ -87,7 +100,7 @@ class VisionParams(BaseModel):
             class_thresholds={"person": self.person_threshold},
             iou_threshold=self.iou_threshold, threads=self.threads,
             tile_aspect=self.tile_aspect if self.tiling else None,
-            tile_size=self.tile_size,
+            tile_size=self.tile_size, input_pixels=self.input_pixels,
         )
 
     def person_config(self) -> DetectorConfig:

@@ -90,12 +90,18 @@ class Detectors:
         self.model_name = coco.model_name + (f"+{person._name}" if person else "") + (
             f"+crops:{crops._name}" if crops else "")
 
-    def detect(self, image_bgr: np.ndarray) -> list[Detection]:
-        """Every detection of the frame, best first."""
-        dets = self.coco.detect(image_bgr)
+    def detect(self, image_bgr: np.ndarray, deadline: float | None = None) -> list[Detection]:
+        """Every detection of the frame, best first (the COCO model's tiles within
+        ``deadline``: :meth:`Detector.detect`)."""
+        dets = self.coco.detect(image_bgr, deadline)
         if self.person is not None:
             dets = [d for d in dets if d.label != "person"] + self.person.detect(image_bgr)
         return sorted(dets, key=lambda d: -d.score)
+
+    @property
+    def shed(self) -> int:
+        """Tiles the last :meth:`detect` left out for its deadline."""
+        return self.coco.shed
 
     def detect_crops(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]]
                      ) -> list[Detection]:
@@ -125,5 +131,7 @@ def build(params: VisionParams, coco: Path | None = None, person: Path | None = 
             return Detectors(detector)
     model = PersonModel(person or person_model_path(), params.person_config(),
                         params.person_input_height, params.person_max_width)
+    if params.crops:
+        model.crop_detector(params.crop_input, params.crop_threshold)  # built now, not on frame 1
     return Detectors(detector, model if params.person_model else None,
                      model if params.crops else None, params.crop_input, params.crop_threshold)

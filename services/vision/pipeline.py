@@ -45,14 +45,17 @@ class FrameResult:
     inference_ms: float
     crop_ms: float = 0.0
     crops_waited: bool = False  # crops were on but the frame's clusters did not come in time
+    tiles_shed: int = 0  # tiles left out for the frame budget
+    crops_cut: bool = False  # the frame budget allowed fewer crops than crop_max (maybe none)
 
 
 def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
-                 detections: list[Detection], clusters: Clusters | None, calib: Calibration | None
-                 ) -> tuple[list[Detection], list[Box2D]]:
+                 detections: list[Detection], clusters: Clusters | None, calib: Calibration | None,
+                 limit: int | None = None) -> tuple[list[Detection], list[Box2D]]:
     """The frame's detections joined by the person model's on LiDAR-guided crops
-    (:mod:`services.vision.crops`), and the crop windows (x1, y1, x2, y2); the detections
-    unchanged without crops, clusters, a calibration of the frame's size or a crop model."""
+    (:mod:`services.vision.crops`; the best ``limit`` of them at most), and the crop windows
+    (x1, y1, x2, y2); the detections unchanged without crops, clusters, a calibration of the
+    frame's size or a crop model."""
     h, w = frame.shape[:2]
     if (not params.crops or getattr(detector, "crops", None) is None or clusters is None or calib is None
             or (calib.image_width, calib.image_height) != (w, h)):
@@ -63,6 +66,7 @@ def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
                            min_points=params.crop_min_points,
                            seen=[d.box for d in detections] if params.crop_skip_seen else (),
                            seen_cover=params.crop_seen_cover)
+    windows = windows[:limit] if limit is not None else windows
     if not windows:
         return detections, []
     found = detector.detect_crops(frame, windows)
@@ -132,6 +136,7 @@ class Vision:
         self.lidar = LidarFloor()
         self.clusters = ClusterBuffer()
         self._lock = threading.Lock()
+        self._crop_s: float | None = None  # one crop's share of a batch's time, smoothed
 
     def set_clusters(self, clusters: Clusters) -> None:
         """The lidar service's Clusters: its ground plane (with ``lidar_floor``), and the
@@ -177,34 +182,58 @@ class Vision:
             return None  # the calibration belongs to another resolution
         return lidar_floor_mask(points, calib, ground, size, self.params.floor_config)
 
+    def _crop_limit(self, deadline: float | None) -> int | None:
+        """How many crops still fit before ``deadline`` at the measured cost of one (none
+        without a deadline; all until a cost is measured)."""
+        if deadline is None or self._crop_s is None:
+            return None
+        return max(0, int((deadline - time.perf_counter()) / self._crop_s))
+
     def process(self, msg: CompressedImage, seq: int) -> FrameResult:
-        """One frame → detections and floor; :class:`ImageError` if the payload is no image."""
+        """One frame → detections and floor; :class:`ImageError` if the payload is no image.
+
+        Within ``frame_budget_ms`` from the call: the whole-frame pass always runs; tiles,
+        the wait for the frame's clusters and the crops only as far as the budget allows
+        (a late frame is one fusion cannot use)."""
+        start = time.perf_counter()
+        budget = self.params.frame_budget_ms
+        deadline = None if budget is None else start + budget / 1e3
         frame = decode_image(msg.data, self.params.max_pixels)
         h, w = frame.shape[:2]
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id, seq=seq,
                         robot_id=msg.header.robot_id)
         quality = assess(frame, self.params.quality)
         t0 = time.perf_counter()
-        detections = self.detector.detect(frame)
+        detections = self.detector.detect(frame, deadline)
         infer_ms = (time.perf_counter() - t0) * 1e3
         windows: list[Box2D] = []
-        crop_ms, waited = 0.0, False
+        crop_ms, waited, cut = 0.0, False, False
         if (self.params.crops and getattr(self.detector, "crops", None) is not None
                 and self.calibration is not None):
-            clusters = self.clusters.at(msg.header.stamp, self.params.crop_max_age_s, self.params.crop_wait_s)
+            wait = self.params.crop_wait_s
+            if deadline is not None:
+                wait = max(0.0, min(wait, deadline - time.perf_counter()))
+            clusters = self.clusters.at(msg.header.stamp, self.params.crop_max_age_s, wait)
             waited = clusters is None
+            limit = self._crop_limit(deadline)
+            cut = limit is not None and limit < self.params.crop_max
             t1 = time.perf_counter()
-            detections, windows = guided_crops(self.detector, self.params, frame, detections, clusters,
-                                               self.calibration)
+            if limit != 0:
+                detections, windows = guided_crops(self.detector, self.params, frame, detections,
+                                                   clusters, self.calibration, limit)
             crop_ms = (time.perf_counter() - t1) * 1e3
+            if windows:
+                one = crop_ms / 1e3 / len(windows)
+                self._crop_s = one if self._crop_s is None else 0.7 * self._crop_s + 0.3 * one
         det_msg = Detections(header=header, image_width=w, image_height=h, detections=detections,
                              quality=quality, model=self.detector.model_name,
                              inference_ms=infer_ms + crop_ms, crops=windows)
+        shed = self.detector.shed
         if not self.params.floor:
-            return FrameResult(det_msg, None, frame, None, infer_ms + crop_ms, crop_ms, waited)
+            return FrameResult(det_msg, None, frame, None, infer_ms + crop_ms, crop_ms, waited, shed, cut)
         use_image = not (quality.degraded and quality.reason in ("dark", "smoke"))
         floor = assess_floor(frame, (w, h), self.params.floor_config,
                              lidar_mask=self._lidar_mask(msg.header.stamp, (w, h)),
                              plane=self._plane(), use_image=use_image)
         return FrameResult(det_msg, floor.message(header, w, h), frame, floor, infer_ms + crop_ms,
-                           crop_ms, waited)
+                           crop_ms, waited, shed, cut)

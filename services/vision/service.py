@@ -91,6 +91,10 @@ def serve(node: Node, settings: VisionSettings, vision: Vision) -> None:
             node.count("crop_persons", sum(d.origin == "crop" for d in dets.detections))
         if result.crops_waited:
             node.count("crops_no_clusters")
+        if result.tiles_shed:
+            node.count("tiles_shed", result.tiles_shed)
+        if result.crops_cut:
+            node.count("crops_budget_limited")
         node.timing("frame_ms", (time.perf_counter() - t0) * 1e3)
         if dets.quality.degraded:
             node.count(f"degraded_{dets.quality.reason}")

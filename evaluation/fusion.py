@@ -84,8 +84,10 @@ SEEN_IOU = 0.5
 
 
 def kitti_class(obj: FusedObject, ridden: np.ndarray) -> str | None:
-    """The KITTI class of a fused object; ``ridden`` holds the frame's bicycle/motorbike boxes."""
-    if "camera" in obj.sources:
+    """The KITTI class of a fused object, by its camera label or else by its shape label (a
+    vehicle shape can overrule a weak camera label); ``ridden`` holds the frame's
+    bicycle/motorbike boxes."""
+    if "camera" in obj.sources and (obj.label in COCO_TO_KITTI or obj.label not in SHAPE_TO_KITTI):
         cls = COCO_TO_KITTI.get(obj.label)
         if cls == "Pedestrian" and obj.image_box is not None and len(ridden) and \
                 iou_matrix(np.array([obj.image_box]), ridden).max() > 0.1:

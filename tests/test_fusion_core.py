@@ -11,6 +11,7 @@ import pytest
 from common.messages import (
     Clusters,
     CompressedImage,
+    Detection,
     FloorAssessment,
     FloorObstacle,
     Hazard,
@@ -306,3 +307,21 @@ def test_no_person_box_weighs_by_what_the_camera_could_have_seen(fusion: Fusion)
     edge = cluster(4.0, 3.15, cid=0)  # partly outside the image's left edge
     seen, blind = victim_confidence(fusion, [edge], 0)
     assert 0.6 * blind < seen < blind
+
+
+def test_a_vehicle_shape_overrules_a_weak_camera_label_but_never_a_person_box() -> None:
+    car = cluster(12.0, 0.0, size=(4.0, 1.7, 1.5), cid=1)  # vehicle-sized
+    box = image_box(CAL, car)
+
+    def label_of(det: Detection) -> tuple[str, list[str]]:
+        f = Fusion("r1", FusionParams(), CAL)
+        r = f.fuse(scan3d(1.0, [car]), detections(1.0, [det]))
+        assert r.objects is not None
+        (obj,) = r.objects.objects
+        return obj.label, obj.sources
+
+    bench = Detection(class_id=13, label="bench", role="obstacle", score=0.44, box=box)
+    assert label_of(bench) == ("vehicle", ["camera", "lidar3d"])  # a car called a bench
+    truck = Detection(class_id=7, label="truck", role="obstacle", score=0.44, box=box)
+    assert label_of(truck)[0] == "truck"  # the camera's vehicle class stays
+    assert label_of(person(box, 0.3))[0] == "person"  # a person box is never overruled

@@ -283,7 +283,7 @@ class Fusion:
                            (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)), c.height)
             j, iou = by_cluster.get(i, (-1, 0.0))
             if 0 <= j < n_yolo:
-                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape.label))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape))
                 continue
             alone = self._lidar_only(where, shape, float(seen[i]))
             if j < 0:
@@ -294,7 +294,7 @@ class Fusion:
                 obs.append(replace(alone, sources=["camera", "lidar3d"], image_box=_box2d(objs[j][1]),
                                    detectability=0.0))
             else:
-                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape.label))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape))
         obs += found
         matched = {j for j, _ in by_cluster.values()} | set(self._searched)
         # a floor obstacle no cluster corroborates, where a 3D scan covered the floor, is
@@ -358,7 +358,7 @@ class Fusion:
             obb = transform(t_base, np.array([c.obb_center]))[0]
             yaw = math.remainder(c.obb_yaw + turn, math.tau)
             where = _Where(centre, c.range, (_vec(obb), c.obb_size, yaw), c.height)
-            shape = classify_all([c], self.params, self._ranges)[0].label
+            shape = classify_all([c], self.params, self._ranges)[0]
             out.append(self._fused(where, d, box, 0.5, shape))
             self._searched.append(j)
         return out
@@ -388,13 +388,25 @@ class Fusion:
         self.count("outdoor_labels_indoors", sum(o.label in outdoor for o in obs))
         return out
 
-    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float, shape: str) -> Observation:
+    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float, shape: Shape) -> Observation:
+        """A cluster a detector box explains: the box's label, unless the cluster is
+        vehicle-shaped, the box names no person and scores below the shape's confidence (a
+        car cut by the image's edge or seen small is called a bench or a suitcase; the scan
+        holds all of it); a person box is never overruled."""
         conf = min(1.0, d.score + (1.0 - d.score) * 0.5 * iou)  # the LiDAR corroborates the box
+        if shape.label == "vehicle" and d.role != "victim" and d.score < shape.confidence \
+                and d.label not in self.params.outdoor_labels:
+            self.count("camera_labels_overruled")
+            return Observation(
+                label=shape.label, role="obstacle", sources=["camera", "lidar3d"],
+                confidence=shape.confidence, position=where.position, distance=where.distance,
+                box=where.box, image_box=_box2d(box), report_obstacle=True, shape=shape.label,
+                height=where.height)
         return Observation(
             label=d.label, role=d.role, sources=["camera", "lidar3d"], confidence=conf,
             position=where.position, distance=where.distance, box=where.box, image_box=_box2d(box),
             victim_confidence=conf if d.role == "victim" else 0.0, report_obstacle=d.role == "obstacle",
-            camera_label=True, shape=shape, height=where.height,
+            camera_label=True, shape=shape.label, height=where.height,
         )
 
     def _lidar_only(self, where: _Where, shape: Shape, detectability: float) -> Observation:

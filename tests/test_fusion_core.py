@@ -325,3 +325,16 @@ def test_a_vehicle_shape_overrules_a_weak_camera_label_but_never_a_person_box() 
     truck = Detection(class_id=7, label="truck", role="obstacle", score=0.44, box=box)
     assert label_of(truck)[0] == "truck"  # the camera's vehicle class stays
     assert label_of(person(box, 0.3))[0] == "person"  # a person box is never overruled
+
+
+def test_hidden_share_counts_what_nearer_boxes_cover() -> None:
+    from services.fusion.core import hidden_share
+
+    boxes = np.array([[0.0, 0.0, 100.0, 100.0],  # far, its left half behind the next one
+                      [0.0, 0.0, 50.0, 100.0],  # near
+                      [200.0, 0.0, 300.0, 100.0],  # alone
+                      [0.0, 0.0, 100.0, 100.0]])  # behind everything, but not in view
+    visible = np.array([True, True, True, False])
+    ranges = np.array([10.0, 5.0, 10.0, 20.0])
+    assert hidden_share(boxes, visible, ranges).tolist() == [0.5, 0.0, 0.0, 0.0]
+    assert hidden_share(boxes[:1], visible[:1], ranges[:1]).tolist() == [0.0]

@@ -690,17 +690,21 @@ def _area(boxes: np.ndarray) -> np.ndarray:
 def hidden_share(boxes: np.ndarray, visible: np.ndarray, ranges: np.ndarray,
                  grid: int = OCCLUSION_GRID) -> np.ndarray:
     """Share of each visible image box covered by the boxes of clusters nearer to the camera
-    (sampled on a ``grid``×``grid`` lattice): a person behind a pile cannot be detected."""
+    (sampled on a ``grid``×``grid`` lattice): a person behind a pile cannot be detected.
+    All boxes at once: a sample is covered where some nearer box holds both its column and
+    its row, a product of two inside-tables summed over the nearer boxes."""
     out = np.zeros(len(boxes))
+    idx = np.flatnonzero(visible)
+    if len(idx) < 2:
+        return out
+    b, r = boxes[idx], ranges[idx]
     t = (np.arange(grid) + 0.5) / grid
-    for i in np.flatnonzero(visible):
-        front = visible & (ranges < ranges[i])
-        if not front.any():
-            continue
-        x1, y1, x2, y2 = boxes[i]
-        u, v = (a.ravel() for a in np.meshgrid(x1 + t * (x2 - x1), y1 + t * (y2 - y1)))
-        f = boxes[front]
-        covered = ((u[:, None] >= f[:, 0]) & (u[:, None] <= f[:, 2])
-                   & (v[:, None] >= f[:, 1]) & (v[:, None] <= f[:, 3])).any(axis=1)
-        out[i] = covered.mean()
+    u = b[:, 0:1] + t * (b[:, 2:3] - b[:, 0:1])  # n × grid sample columns
+    v = b[:, 1:2] + t * (b[:, 3:4] - b[:, 1:2])  # n × grid sample rows
+    in_u = (u[:, :, None] >= b[:, 0]) & (u[:, :, None] <= b[:, 2])  # n × grid × n
+    in_v = (v[:, :, None] >= b[:, 1]) & (v[:, :, None] <= b[:, 3])
+    front = r[None, :] < r[:, None]  # [i, j]: j nearer than i
+    hits = np.matmul((in_u & front[:, None, :]).astype(np.float32),
+                     in_v.transpose(0, 2, 1).astype(np.float32))  # n × grid × grid
+    out[idx] = (hits > 0).mean(axis=(1, 2))
     return out

@@ -46,7 +46,6 @@ Ranges: NaN (and negative, or below ``range_min``) are invalid and dropped (coun
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -83,6 +82,7 @@ class Beams:
     in_view: np.ndarray  # eq. 2: inside the image's columns
     range_max: float
     invalid: int  # NaN / negative / below range_min
+    xy: np.ndarray  # N×2 beam end points (NaN range: NaN)
 
 
 def prepare(scan: LaserScan, calib: Calibration, min_depth: float = 0.05) -> Beams:
@@ -104,8 +104,9 @@ def prepare(scan: LaserScan, calib: Calibration, min_depth: float = 0.05) -> Bea
         column = np.where(front, uvw[:, 0] / uvw[:, 2], np.nan)
     with np.errstate(invalid="ignore"):
         in_view = front & (column >= 0) & (column <= calib.image_width) & (valid | through)
-    return Beams(angle, np.where(valid | through, rr, np.nan), valid, through, column, in_view,
-                 float(scan.range_max), invalid)
+    ranges = np.where(valid | through, rr, np.nan)
+    xy = np.column_stack([ranges * np.cos(angle), ranges * np.sin(angle)])
+    return Beams(angle, ranges, valid, through, column, in_view, float(scan.range_max), invalid, xy)
 
 
 @dataclass(frozen=True)
@@ -126,10 +127,14 @@ class Line:
 
 
 def _tls(xy: np.ndarray) -> tuple[np.ndarray, float]:
-    """Total-least-squares line through points: (unit normal, offset ≥ 0)."""
+    """Total-least-squares line through points: (unit normal, offset ≥ 0). The normal is the
+    minor axis of the points' 2×2 scatter, in closed form (an SVD of the N×2 points cost
+    more than the rest of the opening search)."""
     c = xy.mean(axis=0)
-    _, _, vt = np.linalg.svd(xy - c, full_matrices=False)
-    n = vt[1]
+    d = xy - c
+    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
+    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # the major axis
+    n = np.array([-math.sin(theta), math.cos(theta)])
     off = float(n @ c)
     return (-n, -off) if off < 0 else (n, off)
 
@@ -171,8 +176,7 @@ def fit_line(xy: np.ndarray, tolerance: float, max_samples: int = 40,
 
 
 def _points(beams: Beams, idx: np.ndarray) -> np.ndarray:
-    r = beams.range[idx]
-    return np.column_stack([r * np.cos(beams.angle[idx]), r * np.sin(beams.angle[idx])])
+    return beams.xy[idx]
 
 
 def _chord(r1: float, r2: float, a1: float, a2: float) -> float:
@@ -241,9 +245,12 @@ def _smooth(depth: np.ndarray) -> np.ndarray:
     if len(depth) < 3:
         return depth
     padded = np.r_[depth[0], depth, depth[-1]]
-    with warnings.catch_warnings():  # all three NaN (beams through, or parallel): stays NaN
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(np.stack([padded[:-2], padded[1:-1], padded[2:]]), axis=0)
+    # nanmedian of each three, by hand (numpy's goes through masked arrays: most of the
+    # opening search's time): sorted with NaN last, the middle of the values there are;
+    # all three NaN (beams through, or parallel) stays NaN
+    s = np.sort(np.stack([padded[:-2], padded[1:-1], padded[2:]]), axis=0)
+    count = np.isfinite(s).sum(axis=0)
+    return np.where(count == 3, s[1], np.where(count == 2, (s[0] + s[1]) / 2.0, s[0]))
 
 
 def _box_width(beams: Beams, inside: np.ndarray, line: Line) -> float:

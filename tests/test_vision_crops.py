@@ -287,3 +287,6 @@ def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
     windows, cut = run(30.0, 2.0)  # 20 ms a crop: at most one fits in 30 ms
     assert windows <= 1 and cut
     assert run(None, 3.0) == (3, False)  # no budget, no cut
+    vision._crop_s = 10.0  # a cost measured in a burst of load: no crop fits 30 ms ...
+    frames = [run(30.0, 4.0 + k)[0] for k in range(60)]
+    assert frames[0] == 0 and max(frames) >= 1  # ... until the estimate comes down and a crop runs

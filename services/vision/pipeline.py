@@ -184,10 +184,15 @@ class Vision:
 
     def _crop_limit(self, deadline: float | None) -> int | None:
         """How many crops still fit before ``deadline`` at the measured cost of one (none
-        without a deadline; all until a cost is measured)."""
+        without a deadline; all until a cost is measured). While none fits the cost is
+        taken 10 % lower each frame, so one measured in a burst of load cannot keep the
+        crops off for good: a crop runs again and measures anew."""
         if deadline is None or self._crop_s is None:
             return None
-        return max(0, int((deadline - time.perf_counter()) / self._crop_s))
+        n = max(0, int((deadline - time.perf_counter()) / self._crop_s))
+        if n == 0:
+            self._crop_s *= 0.9
+        return n
 
     def process(self, msg: CompressedImage, seq: int) -> FrameResult:
         """One frame → detections and floor; :class:`ImageError` if the payload is no image.

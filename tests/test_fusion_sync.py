@@ -86,15 +86,6 @@ def test_a_camera_lagging_beyond_the_timeout_is_not_waited_for() -> None:
     assert [p.reason for p in pairs][-1:] == ["camera_late"] and s.waiting() == 0
 
 
-def test_a_camera_late_only_in_its_tail_is_waited_for_up_to_the_timeout() -> None:
-    s = sync()
-    for k in range(20):  # most frames 0.15 s after their scans, every fifth 0.6 s
-        t = 1.0 + 0.1 * k
-        s.add_scan(scan(t), now=t)
-        s.add_detections(detections(t, []), now=t + (0.6 if k % 5 == 0 else 0.15))
-    assert s.wait_s(3.5) == (pytest.approx(0.3), "timeout")  # the 90th percentile, capped
-
-
 def test_a_silent_camera_is_not_waited_for() -> None:
     s = sync()
     s.add_scan(scan(1.0), now=0.0)

@@ -72,12 +72,9 @@ class FrameSync(Generic[S]):
 
     How long it waits follows the camera's observed lag behind the scans (its 90th
     percentile plus ``margin``), at most ``timeout``. A scan does not wait at all for a
-    frame that cannot come in time: when the typical (median) lag exceeds ``timeout`` (a
-    detector slower than the budget: ``camera_late``), or when no frame came for
-    ``buffer_s`` (no camera: ``camera_silent``). A camera whose tail only is late is waited
-    for up to ``timeout``: most of its frames still come in time (on the synthetic site
-    the 90th percentile alone gave up on every frame: ``camera_share`` ≤ 0.04). Before the
-    first frame a scan waits the whole ``timeout``.
+    frame that cannot come in time: when that lag exceeds ``timeout`` (a detector slower
+    than the budget: ``camera_late``), or when no frame came for ``buffer_s`` (no camera:
+    ``camera_silent``). Before the first frame a scan waits the whole ``timeout``.
     """
 
     def __init__(self, slop: float, timeout: float, buffer_s: float = 2.0, max_waiting: int = 8,
@@ -100,12 +97,12 @@ class FrameSync(Generic[S]):
         if heard is not None and now - heard > self.buffer_s:
             return 0.0, "camera_silent"
         lag = self.delays.camera_lag()
-        typical = self.delays.camera_lag(0.5)
-        if lag is None or typical is None:
+        if lag is None:
             return self.timeout, "timeout"
-        if typical + self.margin > self.timeout:
+        wait = max(0.0, lag + self.margin)
+        if wait > self.timeout:
             return 0.0, "camera_late"
-        return min(self.timeout, max(0.0, lag + self.margin)), "timeout"
+        return wait, "timeout"
 
     def _best(self, stamp: float) -> Detections | None:
         best, err = None, self.slop

@@ -6,6 +6,8 @@ Transforms are 4×4 matrices named ``T_<to>_<from>`` so that ``p_to = T_to_from 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import numpy.typing as npt
 
@@ -44,6 +46,17 @@ def project(p: np.ndarray, t_cam_from: np.ndarray, xyz: np.ndarray) -> tuple[np.
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = uvw[:, :2] / depth[:, None]
     return uv, cam[:, 2]
+
+
+def major_axis(xy: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """Unit vector of the major axis of N×2 points' (weighted) scatter: the principal
+    direction of the 2×2 covariance in closed form, cheaper than an eigen- or SVD solve on
+    the few dozen points of a wall or a cluster, called thousands of times a second."""
+    w = np.ones(len(xy)) if weights is None else weights
+    d = xy - (w @ xy) / w.sum()
+    sxx, syy, sxy = float(w @ (d[:, 0] ** 2)), float(w @ (d[:, 1] ** 2)), float(w @ (d[:, 0] * d[:, 1]))
+    yaw = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+    return np.array([math.cos(yaw), math.sin(yaw)])
 
 
 # --- rotations -------------------------------------------------------------------------------

@@ -397,11 +397,8 @@ class Fusion:
         if shape.label == "vehicle" and d.role != "victim" and d.score < shape.confidence \
                 and d.label not in self.params.outdoor_labels:
             self.count("camera_labels_overruled")
-            return Observation(
-                label=shape.label, role="obstacle", sources=["camera", "lidar3d"],
-                confidence=shape.confidence, position=where.position, distance=where.distance,
-                box=where.box, image_box=_box2d(box), report_obstacle=True, shape=shape.label,
-                height=where.height)
+            return replace(self._lidar_only(where, shape, 0.0), sources=["camera", "lidar3d"],
+                           image_box=_box2d(box))
         return Observation(
             label=d.label, role=d.role, sources=["camera", "lidar3d"], confidence=conf,
             position=where.position, distance=where.distance, box=where.box, image_box=_box2d(box),

@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from common import geometry
 from common.messages import Cluster
 from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all
@@ -31,11 +32,8 @@ def project(points: np.ndarray, P: np.ndarray, t_cam: np.ndarray, min_depth: flo
     the frame is then a comparison."""
     if len(points) == 0:
         return np.zeros((0, 2))
-    cam = points[:, :3] @ t_cam[:3, :3].T + t_cam[:3, 3]
-    uvw = cam @ P[:, :3].T + P[:, 3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = uvw[:, :2] / uvw[:, 2:3]
-    uv[cam[:, 2] < min_depth] = np.nan
+    uv, depth = geometry.project(P, t_cam, points[:, :3])
+    uv[depth < min_depth] = np.nan
     return uv
 
 

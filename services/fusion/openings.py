@@ -51,6 +51,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.geometry import major_axis
 from common.messages import Box2D, Calibration, LaserScan, Opening
 from services.fusion.params import FusionParams
 
@@ -127,14 +128,12 @@ class Line:
 
 
 def _tls(xy: np.ndarray) -> tuple[np.ndarray, float]:
-    """Total-least-squares line through points: (unit normal, offset ≥ 0). The normal is the
-    minor axis of the points' 2×2 scatter, in closed form (an SVD of the N×2 points cost
-    more than the rest of the opening search)."""
+    """Total-least-squares line through points: (unit normal, offset ≥ 0). The normal is
+    square to the points' major axis (:func:`common.geometry.major_axis`: an SVD of the N×2
+    points cost more than the rest of the opening search)."""
     c = xy.mean(axis=0)
-    d = xy - c
-    sxx, syy, sxy = float(d[:, 0] @ d[:, 0]), float(d[:, 1] @ d[:, 1]), float(d[:, 0] @ d[:, 1])
-    theta = 0.5 * math.atan2(2.0 * sxy, sxx - syy)  # the major axis
-    n = np.array([-math.sin(theta), math.cos(theta)])
+    ax, ay = major_axis(xy)
+    n = np.array([-ay, ax])
     off = float(n @ c)
     return (-n, -off) if off < 0 else (n, off)
 
@@ -173,10 +172,6 @@ def fit_line(xy: np.ndarray, tolerance: float, max_samples: int = 40,
         keep = np.abs(xy @ n - off) <= tolerance
     resid = np.abs(xy[keep] @ n - off)
     return Line(n, off, float(np.sqrt(np.mean(resid**2))) if keep.any() else math.inf, int(keep.sum()))
-
-
-def _points(beams: Beams, idx: np.ndarray) -> np.ndarray:
-    return beams.xy[idx]
 
 
 def _chord(r1: float, r2: float, a1: float, a2: float) -> float:
@@ -293,7 +288,7 @@ def door_state(beams: Beams, box: Box2D, kind: str, params: FusionParams, robot_
     neighbours = np.concatenate([fit_l, fit_r])
     is_left = np.r_[np.ones(len(fit_l), bool), np.zeros(len(fit_r), bool)][beams.valid[neighbours]]
     wall_idx = neighbours[beams.valid[neighbours]]
-    line = fit_line(_points(beams, wall_idx), params.wall_tolerance, side=is_left)
+    line = fit_line(beams.xy[wall_idx], params.wall_tolerance, side=is_left)
     if line is not None and line.inliers < max(MIN_WALL_BEAMS, 0.3 * len(wall_idx)):
         line = None
     value = paper_value
@@ -343,7 +338,7 @@ def runs(beams: Beams, idx: np.ndarray) -> list[np.ndarray]:
     where neighbouring points lie farther apart than five beam spacings (a depth jump)."""
     if len(idx) < 2:
         return [idx] if len(idx) and beams.valid[idx[0]] else []
-    pts = _points(beams, idx)
+    pts = beams.xy[idx]
     step = np.abs((np.diff(beams.angle[idx]) + math.pi) % (2.0 * math.pi) - math.pi)  # across ±π too
     gaps = np.hypot(*np.diff(pts, axis=0).T)
     with np.errstate(invalid="ignore"):
@@ -364,7 +359,7 @@ def segments(beams: Beams, idx: np.ndarray, tolerance: float, min_points: int) -
         run = stack.pop()
         if len(run) < min_points:
             continue
-        pts = _points(beams, run)
+        pts = beams.xy[run]
         chord = pts[-1] - pts[0]
         norm = float(np.hypot(*chord))
         if norm < 1e-9:
@@ -390,7 +385,7 @@ def _jamb(beams: Beams, wall: int, past: int, line: Line, tolerance: float
     middle is off by at most half that spacing. When beam ``past`` lands on the jamb's
     face too (square behind the wall point, within ``tolerance``) the jamb is measured.
     """
-    p, q = _points(beams, np.array([wall, past]))
+    p, q = beams.xy[np.array([wall, past])]
     on_wall = p - (p @ line.normal - line.offset) * line.normal
     along = np.array([-line.normal[1], line.normal[0]])
     if beams.valid[past] and q @ line.normal - line.offset > 0 and abs((q - p) @ along) <= tolerance:
@@ -451,7 +446,7 @@ def _gap(beams: Beams, a: np.ndarray, b: np.ndarray, order: np.ndarray, position
     angle order, ``position`` a beam's place in it), if they are one straight wall with a
     passage between them. Its edges are the jambs: the wall's end beams on each side."""
     walls = np.concatenate([a, b])
-    pts = _points(beams, walls)
+    pts = beams.xy[walls]
     n, off = _tls(pts)
     if np.abs(pts @ n - off).max() > 2.0 * params.wall_tolerance:
         return None
@@ -464,7 +459,7 @@ def _gap(beams: Beams, a: np.ndarray, b: np.ndarray, order: np.ndarray, position
     line = Line(n, off, 0.0, len(walls))
     first = position[int(a[0])]
     span = order[first: position[int(b[-1])] + 1]
-    depth = _smooth(_points(beams, span) @ n - off)  # square to the wall (a leaf's recess)
+    depth = _smooth(beams.xy[span] @ n - off)  # square to the wall (a leaf's recess)
     on = beams.valid[span] & (np.abs(depth) <= params.jamb_tolerance)
     k_b = position[int(b[0])] - first
     k_a = _wall_end(on, position[int(a[-1])] - first, 1, k_b)
@@ -552,7 +547,7 @@ def recessed_doors(beams: Beams, params: FusionParams, exclude: Sequence[tuple[f
     for run in (r for idx in _orders(beams, in_view) for r in runs(beams, idx)):
         if len(run) < 2 * m + 3:
             continue
-        pts = _points(beams, run)
+        pts = beams.xy[run]
         line = fit_line(pts, params.jamb_tolerance)
         if line is None or line.inliers < 2 * m:
             continue

@@ -33,18 +33,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from common.geometry import major_axis
 from services.lidar.cloud import voxel_downsample
 from services.lidar.cluster import _too_big, compact, dbscan
 from services.lidar.params import LidarParams
-
-
-def _axis(xy: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Unit vector of the weighted principal axis of the ground-plan points (the 2×2
-    covariance in closed form, as in ``boxes.py``)."""
-    d = xy - (w @ xy) / w.sum()
-    sxx, syy, sxy = (w * d[:, 0] ** 2).sum(), (w * d[:, 1] ** 2).sum(), (w * d[:, 0] * d[:, 1]).sum()
-    yaw = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-    return np.array([np.cos(yaw), np.sin(yaw)])
 
 
 def _members(labels: np.ndarray) -> list[np.ndarray]:
@@ -131,7 +123,7 @@ def _low_tails(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray, p: Lida
     out = np.zeros(len(xy), dtype=bool)
     if len(xy) < 3:
         return out
-    along = xy @ _axis(xy, weights)
+    along = xy @ major_axis(xy, weights)
     k = ((along - along.min()) / p.people_bin).astype(np.intp)
     top = np.zeros(int(k.max()) + 1)
     np.maximum.at(top, k, heights)
@@ -158,7 +150,7 @@ def split_cluster(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray,
         members = todo.pop()
         cut = None
         if weights[members].sum() >= 2 * p.people_min_points and len(members) >= 3:
-            u = _axis(xy[members], weights[members])
+            u = major_axis(xy[members], weights[members])
             along = xy[members] @ u
             if along.max() - along.min() >= p.people_min_length:
                 prof = top_profile(along, heights[members], p.people_bin, p.people_smooth)
@@ -199,7 +191,7 @@ def _all_people(xy: np.ndarray, heights: np.ndarray, weights: np.ndarray, piece:
             continue
         length = 0.0
         if m.sum() >= 2:
-            along = xy[m] @ _axis(xy[m], weights[m])
+            along = xy[m] @ major_axis(xy[m], weights[m])
             length = float(along.max() - along.min())
         if length > p.people_max_other:
             return False
@@ -230,7 +222,7 @@ def split_people(xyz: np.ndarray, heights: np.ndarray, weights: np.ndarray, labe
     groups = _members(np.where(keep, labels, n))
     for c in cand:
         members = groups[c]
-        along = xyz[members, :2] @ _axis(xyz[members, :2], weights[members])
+        along = xyz[members, :2] @ major_axis(xyz[members, :2], weights[members])
         if along.max() - along.min() > p.people_max_length:
             continue
         piece = split_cluster(xyz[members, :2], heights[members], weights[members], p)

@@ -116,9 +116,9 @@ def defaults(photos: list[np.ndarray], threads: int, n: int) -> dict[str, object
     crops: list[float] = []
 
     def with_crops(f: tuple[np.ndarray, Clusters, Calibration]) -> object:
-        found, windows = guided_crops(new, new_p, f[0], new.detect(f[0]), f[1], f[2])
-        crops.append(len(windows))
-        return found
+        out = guided_crops(new, new_p, f[0], new.detect(f[0]), f[1], f[2])
+        crops.append(len(out.windows))
+        return out.detections
 
     def crops_only(f: tuple[np.ndarray, Clusters, Calibration]) -> object:
         return guided_crops(new, new_p, f[0], [], f[1], f[2])

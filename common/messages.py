@@ -317,6 +317,14 @@ class Detection(Model):
         default="frame", description="found on the whole frame (tiles included) or on a LiDAR-guided crop")
 
 
+class Look(Model):
+    """A person-sized LiDAR cluster the person model examined on an enlarged crop."""
+
+    box: Box2D = Field(description="the cluster's 3D box projected into the image (x1, y1, x2, y2)")
+    score: float = Field(ge=0, le=1, description="the best person score of any candidate centred on it, "
+                                                 "below the detection threshold too (0: none at all)")
+
+
 class Detections(Message):
     """Detector output for one camera frame (header stamp = the frame's stamp)."""
 
@@ -329,6 +337,9 @@ class Detections(Message):
     crops: list[Box2D] = Field(
         default_factory=list, max_length=256,
         description="image windows detected again around person-sized LiDAR clusters (x1, y1, x2, y2)")
+    looks: list[Look] = Field(
+        default_factory=list, max_length=256,
+        description="the person-sized clusters those windows held whole, and how person-like each looked")
 
 
 class FloorObstacle(Model):

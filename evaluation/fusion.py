@@ -148,7 +148,7 @@ def frame_inputs(root: Path, detect: Any, criteria: Criteria,
     from services.lidar.params import LidarParams
     from services.lidar.pipeline import process, to_messages
     from services.vision.persons import Detectors
-    from services.vision.pipeline import guided_crops
+    from services.vision.pipeline import Crops, guided_crops
     from services.vision.quality import assess
 
     lidar_params = LidarParams()
@@ -163,12 +163,12 @@ def frame_inputs(root: Path, detect: Any, criteria: Criteria,
         h, w = image.shape[:2]
         truth = frame_truth(frame, points, criteria)
         if isinstance(detect, Detectors):
-            found, crops = guided_crops(detect, vision or VisionParams(), image, detect.detect(image),
-                                        clusters, truth.calib)
+            crops = guided_crops(detect, vision or VisionParams(), image, detect.detect(image),
+                                 clusters, truth.calib)
         else:
-            found, crops = detect(image), []
-        dets = Detections(header=header, image_width=w, image_height=h, detections=found,
-                          quality=assess(image), crops=crops)
+            crops = Crops(detect(image), [], [])
+        dets = Detections(header=header, image_width=w, image_height=h, detections=crops.detections,
+                          quality=assess(image), crops=crops.windows, looks=crops.looks)
         yield FrameInputs(frame, truth.calib, clusters, dets, truth, points, result)
 
 

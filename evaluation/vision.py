@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
 
         def detect(image: np.ndarray, clusters: Clusters | None = None,
                    calib: Calibration | None = None) -> list[Detection]:
-            return guided_crops(detector, params, image, detector.detect(image), clusters, calib)[0]
+            return guided_crops(detector, params, image, detector.detect(image), clusters, calib).detections
 
         for d in args.dirs:
             per_folder[str(d)] = evaluate(kitti_frames(d, lidar=params.crops), detect,

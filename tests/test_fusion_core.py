@@ -14,8 +14,10 @@ from common.messages import (
     Detection,
     FloorAssessment,
     FloorObstacle,
+    FusedObject,
     Hazard,
     Header,
+    Look,
     Odometry,
     Plane,
 )
@@ -137,6 +139,35 @@ def test_camera_sees_no_person_where_the_shape_fits_one(fusion: Fusion) -> None:
     assert r.objects is not None
     ahead, back = r.objects.objects
     assert not ahead.possible_victim and ahead.role == "obstacle" and back.possible_victim
+
+
+def test_a_person_shape_the_camera_looked_at_closely_and_saw_no_one_in_is_no_victim(fusion: Fusion) -> None:
+    box = image_box(CAL, PERSON)
+
+    def fused(score: float | None, reason: str | None = None, at: tuple[float, ...] = box) -> FusedObject:
+        det = detections(1.0, [], reason)
+        if score is not None:
+            det.looks = [Look(box=(at[0], at[1], at[2], at[3]), score=score)]
+        r = fusion.fuse(scan3d(1.0, [PERSON]), det)
+        assert r.objects is not None
+        return r.objects.objects[0]
+
+    nobody = fused(0.02)  # the person model, on the cluster's crop, found nothing person-like
+    assert nobody.role == "obstacle" and nobody.label == "obstacle" and not nobody.possible_victim
+    assert fusion.counters["persons_the_camera_contradicts"] == 1
+    assert fused(0.3).possible_victim  # person-like, below the detection threshold: still a victim
+    assert fused(None).possible_victim  # the camera did not look closely
+    assert fused(0.02, "dark").possible_victim  # nor can it in the dark
+    assert fused(0.02, at=(0.0, 0.0, 20.0, 20.0)).possible_victim  # a look at something else
+    lying = cluster(4.0, -1.0, size=(1.8, 0.5, 0.35), cid=2)
+    det = detections(2.0, []).model_copy(update={"looks": [Look(box=image_box(CAL, lying), score=0.0)]})
+    r = fusion.fuse(scan3d(2.0, [lying]), det)  # a body on the floor stays one: the model is surest upright
+    assert r.objects is not None and r.objects.objects[0].label == "person_lying"
+    assert r.objects.objects[0].possible_victim
+    off = Fusion("r1", FusionParams(look_max_score=None), CAL)
+    r = off.fuse(scan3d(1.0, [PERSON]), detections(1.0, []).model_copy(
+        update={"looks": [Look(box=box, score=0.0)]}))
+    assert r.objects is not None and r.objects.objects[0].possible_victim
 
 
 def test_flat_clusters_are_walls_when_they_line_up_and_never_victims(fusion: Fusion) -> None:

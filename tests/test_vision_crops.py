@@ -20,9 +20,11 @@ from services.fusion.params import FusionParams
 from services.fusion.shapes import classify_all
 from services.vision import yolov8
 from services.vision.crops import (
+    CropPlan,
     agrees,
     crop_plan,
     crop_windows,
+    looks,
     merge,
     person_sized,
     project_clusters,
@@ -144,6 +146,12 @@ def test_the_crops_of_a_frame_run_as_one_batch_and_map_back_to_full_image_pixels
     for (x, y, s, _), d in zip(windows[:2], sorted(found, key=lambda d: d.box[0]), strict=True):
         k = s / 64  # the net's 64 px are the window's s px
         np.testing.assert_allclose(d.box, (x + 22 * k, y + 12 * k, x + 42 * k, y + 52 * k), atol=1e-3)
+    # below the threshold, the same box is a weak one: how person-like the window looked
+    dim = image.copy()
+    dim[50:150, 100:200] = 77  # scores 0.3
+    found, weak = det.scan_windows(dim, windows[:1], floor=0.1)
+    assert found == [] and [round(d.score, 2) for d in weak] == [0.3]
+    assert det.scan_windows(dim, windows[:1]) == ([], [])
     # a box cut by an inner window edge is the neighbour's business: dropped
     cut = Detector(box_model(box=(60.0, 32.0, 20.0, 40.0)), DetectorConfig(score_threshold=0.5,
                                                                            tile_aspect=None))
@@ -220,9 +228,11 @@ class FakeCrops:
     def __init__(self) -> None:
         self.windows: list[tuple[int, int, int, int]] = []
 
-    def detect_crops(self, image: np.ndarray, windows: Any) -> list[Detection]:
+    def detect_crops(self, image: np.ndarray, windows: Any, floor: float | None = None
+                     ) -> tuple[list[Detection], list[Detection]]:
         self.windows = list(windows)
-        return [person((x + s * 0.4, y + s * 0.2, x + s * 0.6, y + s * 0.8), 0.7) for x, y, s, _ in windows]
+        found = [person((x + s * 0.4, y + s * 0.2, x + s * 0.6, y + s * 0.8), 0.7) for x, y, s, _ in windows]
+        return found, found
 
 
 def test_guided_crops_needs_clusters_a_calibration_of_the_frames_size_and_the_setting() -> None:
@@ -231,14 +241,15 @@ def test_guided_crops_needs_clusters_a_calibration_of_the_frames_size_and_the_se
     fake = FakeCrops()
     det: Detectors = fake  # type: ignore[assignment]
     cl = clusters_at(1.0, [cluster(20.0, 0.0)])
-    dets, windows = guided_crops(det, VisionParams(), frame, [], cl, calib)
+    dets, windows, seen = guided_crops(det, VisionParams(), frame, [], cl, calib)
     assert len(windows) == 1 and [d.origin for d in dets] == ["crop"]
     x1, y1, x2, y2 = windows[0]
     assert (x1, y1, x2 - x1, y2 - y1) == fake.windows[0]
-    assert guided_crops(det, VisionParams(crops=False), frame, [], cl, calib) == ([], [])
-    assert guided_crops(det, VisionParams(), frame, [], None, calib) == ([], [])
+    assert [k.score for k in seen] == [0.7]  # the crop's person stands on the cluster
+    assert guided_crops(det, VisionParams(crops=False), frame, [], cl, calib) == ([], [], [])
+    assert guided_crops(det, VisionParams(), frame, [], None, calib) == ([], [], [])
     small = np.zeros((H // 2, W // 2, 3), np.uint8)
-    assert guided_crops(det, VisionParams(), small, [], cl, calib) == ([], [])
+    assert guided_crops(det, VisionParams(), small, [], cl, calib) == ([], [], [])
 
 
 def test_a_crops_person_counts_only_where_a_guiding_cluster_stands() -> None:
@@ -250,12 +261,46 @@ def test_a_crops_person_counts_only_where_a_guiding_cluster_stands() -> None:
     assert agrees([on], np.zeros((0, 4))) == []
     calib = calibration()
     clusters = [cluster(20.0, 0.0), cluster(20.5, 0.1, cid=1)]  # the second inside the first's crop
-    windows, boxes = crop_plan(clusters, calib, "base")
+    windows, boxes, _ = crop_plan(clusters, calib, "base")
     assert len(windows) == 1 and len(boxes) == 2  # both confirm what the one crop finds
 
 
+def test_a_standing_clusters_crop_holds_a_whole_person_standing_there() -> None:
+    calib = calibration()
+    legs = cluster(12.0, 0.0, size=(0.4, 0.3, 0.8), z0=-0.35, height=0.95)  # the LiDAR sees the legs
+    body = cluster(12.0, 0.0, size=(0.4, 0.3, 1.8))
+    low = cluster(6.0, 0.0, size=(1.7, 0.5, 0.3), cid=1)  # lying: its box stays its own
+    plain, _ = project_clusters([legs, low], calib, "base")
+    stood, _ = project_clusters([legs, low], calib, "base", stand=1.8)
+    whole, _ = project_clusters([body], calib, "base")
+    assert plain[0, 1] > whole[0, 1] + 10  # the legs' box is much lower than a person's
+    np.testing.assert_allclose(stood[0], whole[0], atol=1e-6)
+    np.testing.assert_allclose(stood[1], plain[1], atol=1e-6)
+    plan = crop_plan([legs], calib, "base", stand=1.8)
+    x, y, side, _ = plan.windows[0]
+    assert y <= whole[0, 1] and y + side >= whole[0, 3]  # the window holds the whole person
+    np.testing.assert_allclose(plan.guides[0], plain[0])  # what the fusion matches: the plain box
+
+
+def test_a_look_scores_each_held_cluster_by_the_best_weak_person_centred_on_it() -> None:
+    guides = np.array([[100.0, 100.0, 140.0, 200.0],  # 40×100 px
+                       [300.0, 100.0, 304.0, 200.0],  # a 4 px sliver of a person
+                       [500.0, 100.0, 540.0, 200.0]])  # no window holds it
+    plan = CropPlan([], guides, guides.copy())
+    windows = [(50, 50, 200, 200), (250, 50, 200, 200)]
+    weak = [person((105, 110, 135, 190), 0.3),  # on the first
+            person((150, 100, 190, 200), 0.9),  # in the window, beside the cluster
+            person((280, 100, 320, 200), 0.2)]  # centred 2 px off the sliver: inside its person width
+    seen = looks(plan, windows, weak, (W, H))
+    assert [(k.box, k.score) for k in seen] == [((100.0, 100.0, 140.0, 200.0), 0.3),
+                                                ((300.0, 100.0, 304.0, 200.0), 0.2)]
+    assert [k.score for k in looks(plan, windows, [], (W, H))] == [0.0, 0.0]  # nothing at all: 0
+    assert looks(plan, [(100, 100, 40, 40)], weak, (W, H)) == []  # a window holding part of one
+
+
 class SlowCrops(FakeCrops):
-    """Detectors with no whole-frame box and crops that cost 20 ms each."""
+    """Detectors with no whole-frame box and crops that cost 150 ms each (far more than a
+    frame's decoding on a loaded machine: the budget's arithmetic, not the machine, decides)."""
 
     model_name = "slow"
     shed = 0
@@ -263,9 +308,10 @@ class SlowCrops(FakeCrops):
     def detect(self, image: np.ndarray, deadline: float | None = None) -> list[Detection]:
         return []
 
-    def detect_crops(self, image: np.ndarray, windows: Any) -> list[Detection]:
-        time.sleep(0.02 * len(windows))
-        return super().detect_crops(image, windows)
+    def detect_crops(self, image: np.ndarray, windows: Any, floor: float | None = None
+                     ) -> tuple[list[Detection], list[Detection]]:
+        time.sleep(0.15 * len(windows))
+        return super().detect_crops(image, windows, floor)
 
 
 def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
@@ -283,10 +329,10 @@ def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
 
     vision = Vision(VisionParams(), SlowCrops())  # type: ignore[arg-type]
     vision.calibration = calibration()
-    assert run(30.0, 1.0) == (3, False)  # the cost of a crop is not known yet: all run
-    windows, cut = run(30.0, 2.0)  # 20 ms a crop: at most one fits in 30 ms
+    assert run(250.0, 1.0) == (3, False)  # the cost of a crop is not known yet: all run
+    windows, cut = run(250.0, 2.0)  # 150 ms a crop: at most one fits in 250 ms
     assert windows <= 1 and cut
     assert run(None, 3.0) == (3, False)  # no budget, no cut
-    vision._crop_s = 10.0  # a cost measured in a burst of load: no crop fits 30 ms ...
-    frames = [run(30.0, 4.0 + k)[0] for k in range(60)]
+    vision._crop_s = 2.0  # a cost measured in a burst of load: no crop fits 250 ms ...
+    frames = [run(250.0, 4.0 + k)[0] for k in range(40)]
     assert frames[0] == 0 and max(frames) >= 1  # ... until the estimate comes down and a crop runs

@@ -22,7 +22,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from common.geometry import invert, transform
+from common.geometry import invert, iou_matrix, transform
 from common.messages import (
     Calibration,
     Cluster,
@@ -193,15 +193,39 @@ class Fusion:
         is rescaled and counted; any other mismatch is dropped and counted.
         """
         boxes = np.array([d.box for d in det.detections], dtype=np.float64).reshape(-1, 4)
-        sx = calib.image_width / det.image_width
-        sy = calib.image_height / det.image_height
-        if sx == 1.0 and sy == 1.0:
-            return boxes
-        if abs(sx / sy - 1.0) > self.params.size_tolerance:
+        scale = self._image_scale(det, calib)
+        if scale is None:
             self.count("detections_size_mismatch")
             return None
-        self.count("detections_rescaled")
-        return boxes * np.array([sx, sy, sx, sy])
+        if scale[0] != 1.0 or scale[1] != 1.0:
+            self.count("detections_rescaled")
+        return boxes * scale
+
+    def _image_scale(self, det: Detections, calib: Calibration) -> np.ndarray | None:
+        """(sx, sy, sx, sy) from the frame's pixels to the calibration's; None when the
+        aspects differ."""
+        sx = calib.image_width / det.image_width
+        sy = calib.image_height / det.image_height
+        if abs(sx / sy - 1.0) > self.params.size_tolerance:
+            return None
+        return np.array([sx, sy, sx, sy])
+
+    def looked(self, det: Detections | None, calib: Calibration, proj: assoc.Projection) -> np.ndarray:
+        """Per cluster, the person score of the camera's close look at it (``Detections.looks``:
+        the best of the looks whose box overlaps its projected box by ``look_min_iou``); NaN
+        where the camera did not look (no crop held it, or no usable frame)."""
+        out = np.full(len(proj.boxes), np.nan)
+        scale = None if det is None or not det.looks else self._image_scale(det, calib)
+        if det is None or scale is None or not proj.visible.any():
+            return out
+        boxes = np.array([k.box for k in det.looks], dtype=np.float64) * scale
+        ious = iou_matrix(boxes, proj.boxes)
+        ious[:, ~proj.visible] = 0.0
+        for k, look in enumerate(det.looks):
+            i = int(ious[k].argmax())
+            if ious[k, i] >= self.params.look_min_iou:
+                out[i] = look.score if np.isnan(out[i]) else max(out[i], look.score)
+        return out
 
     def camera_inputs(self, det: Detections | None, calib: Calibration, count: bool = True
                       ) -> tuple[str, bool, list[Detection], np.ndarray]:
@@ -278,6 +302,7 @@ class Fusion:
         obb = transform(t_base, np.array([c.obb_center for c in cl]).reshape(-1, 3))
         seen = (self.person_detectability(cl, shapes, corners, proj, calib, t_cam) if camera_ok
                 else np.zeros(len(cl)))
+        looked = self.looked(det if camera_ok else None, calib, proj)
         for i, (c, shape) in enumerate(zip(cl, shapes, strict=True)):
             where = _Where(centres[i], c.range,
                            (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)), c.height)
@@ -285,7 +310,7 @@ class Fusion:
             if 0 <= j < n_yolo:
                 obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape))
                 continue
-            alone = self._lidar_only(where, shape, float(seen[i]))
+            alone = self._lidar_only(where, shape, float(seen[i]), float(looked[i]))
             if j < 0:
                 obs.append(alone)
             elif alone.possible_victim:
@@ -406,11 +431,25 @@ class Fusion:
             camera_label=True, shape=shape.label, height=where.height,
         )
 
-    def _lidar_only(self, where: _Where, shape: Shape, detectability: float) -> Observation:
+    def _lidar_only(self, where: _Where, shape: Shape, detectability: float,
+                    looked: float = math.nan) -> Observation:
         """A cluster no detector box explains. That the camera found no person there makes a
         person shape less likely one only as far as the camera could have found one
         (:meth:`person_detectability`): its confidence is scaled from 1 (the camera could not
-        have seen a person there) down to ``unconfirmed_victim_factor`` (it surely could)."""
+        have seen a person there) down to ``unconfirmed_victim_factor`` (it surely could).
+        Where the camera looked at a standing shape closely (``looked``: the person model's
+        best score on its crop) and scored below ``look_max_score``, it is no possible
+        victim (:func:`services.vision.crops.looks`). A lying shape stays one: the person
+        model is surest of upright people (``lying_detectability``), and a body on the
+        floor is whom a rescuer must not lose (measured: the synthetic close-pair scene's
+        lying person was lost in daylight when lying shapes were judged too)."""
+        limit = self.params.look_max_score
+        if shape.label == "person" and limit is not None and looked < limit:
+            self.count("persons_the_camera_contradicts")
+            return Observation(
+                label="obstacle", role="obstacle", sources=["lidar3d"], confidence=shape.confidence,
+                position=where.position, distance=where.distance, box=where.box, image_box=None,
+                report_obstacle=True, shape=shape.label, detectability=1.0, height=where.height)
         factor = 1.0 - (1.0 - self.params.unconfirmed_victim_factor) * detectability
         flag, vconf = possible_victim(shape, self.params, factor)
         role: Role = "victim" if flag else ("unknown" if shape.label in ("structure", "unknown")

@@ -103,6 +103,14 @@ class FusionParams(BaseModel):
         description="person shapes the camera saw whole, unoccluded, big enough and standing, without a "
                     "person box, keep this share of confidence (less detectable ones keep more)",
     )
+    look_max_score: float | None = Field(
+        default=0.1, ge=0, le=1,
+        description="a standing person shape the camera examined on a LiDAR-guided crop (Detections.looks) "
+                    "where the person model scored less than this is no possible victim: the camera "
+                    "looked closely and saw no one (none: looks are ignored)")
+    look_min_iou: float = Field(
+        default=0.5, gt=0, le=1,
+        description="a look belongs to the cluster whose projected image box overlaps it this much")
     detect_min_size: float = Field(
         default=0.03, gt=0, le=1,
         description="a person's image box smaller than this share of the image's longer side: "

@@ -18,12 +18,12 @@ classes as a person or cyclist is person-sized here.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from common.geometry import invert, iou_matrix
-from common.messages import Calibration, Cluster, Detection
+from common.messages import Calibration, Cluster, Detection, Look
 
 #: (height above ground, longest side, shortest side) ranges, m: FusionParams' defaults
 #: (person_min/max_height, person_max_footprint; 0.15, lying_max_height,
@@ -33,6 +33,8 @@ PERSON_SIZES: tuple[tuple[tuple[float, float], tuple[float, float], tuple[float,
     ((0.15, 0.4), (1.0, 2.3), (0.0, 1.0)),  # lying
     ((1.4, 2.1), (1.2, 2.3), (0.0, 1.0)),  # cyclist
 )
+#: A standing person's image box is about this share of its height wide, at least.
+PERSON_ASPECT = 0.5
 #: Box corners as ± half sizes (length, width, height).
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
 
@@ -80,14 +82,25 @@ def t_cam_from(calib: Calibration, frame_id: str) -> np.ndarray:
 
 
 def project_clusters(clusters: Sequence[Cluster], calib: Calibration, frame_id: str,
-                     min_depth: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+                     min_depth: float = 0.1, stand: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(N×4 image boxes x1, y1, x2, y2 of the clusters' oriented 3D boxes, clipped to the
-    image; N mask: wholly in front of the camera and partly in the image)."""
+    image; N mask: wholly in front of the camera and partly in the image). With ``stand``,
+    the box of a cluster that stands (its top at least a standing person's least height
+    above the ground) reaches from the ground to ``stand`` m above it at least: where a
+    whole person standing there would be, when the LiDAR sees only part of them."""
     n = len(clusters)
     if n == 0:
         return np.zeros((0, 4)), np.zeros(0, dtype=bool)
     centre = np.array([c.obb_center for c in clusters], dtype=np.float64)
     half = np.array([c.obb_size for c in clusters], dtype=np.float64) / 2.0
+    if stand is not None:
+        height = np.array([c.height for c in clusters], dtype=np.float64)
+        top = centre[:, 2] + half[:, 2]
+        ground = top - height
+        up = height >= PERSON_SIZES[0][0][0]
+        top[up] = ground[up] + np.maximum(height[up], stand)
+        bottom = np.where(up, ground, centre[:, 2] - half[:, 2])
+        centre[:, 2], half[:, 2] = (top + bottom) / 2.0, (top - bottom) / 2.0
     yaw = np.array([c.obb_yaw for c in clusters], dtype=np.float64)
     local = _SIGNS[None] * half[:, None, :]
     cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -124,17 +137,24 @@ def square_window(box: np.ndarray, margin: float, min_side: int, width: int, hei
 def crop_windows(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, **kw: Any
                  ) -> list[tuple[int, int, int, int]]:
     """The windows of :func:`crop_plan`."""
-    return crop_plan(clusters, calib, frame_id, **kw)[0]
+    return crop_plan(clusters, calib, frame_id, **kw).windows
+
+
+class CropPlan(NamedTuple):
+    windows: list[tuple[int, int, int, int]]  # x, y, side, side
+    guides: np.ndarray  # K×4 image boxes of the person-sized clusters in view
+    standing: np.ndarray  # K×4: the same where a whole person standing there would be
 
 
 def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
               margin: float = 0.3, min_side: int = 64, max_box: float = 150.0, max_crops: int = 8,
               size_margin: float = 0.15, min_points: int = 10,
               seen: Sequence[tuple[float, float, float, float]] = (), seen_cover: float = 0.8,
-              ) -> tuple[list[tuple[int, int, int, int]], np.ndarray]:
+              stand: float | None = None) -> CropPlan:
     """The image windows (x, y, side, side) to detect again, and the image boxes (K×4) of
     every person-sized cluster in view (what a crop's person must stand on,
-    :func:`agrees`): one window per person-sized cluster
+    :func:`agrees`), plain and standing (:func:`project_clusters` with ``stand``; windows
+    are cut around those): one window per person-sized cluster
     (:func:`person_sized`) in view whose projected box is at most ``max_box`` px tall
     (a bigger person the whole-frame pass sees at scale) and is not ``seen_cover`` covered
     by one of the boxes ``seen`` (what the whole-frame pass already found there); best
@@ -143,8 +163,9 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
     crop was tried: it loses the enlargement that finds the small ones, 6/9 → 3/9 persons
     on kitti/more.)"""
     if not clusters:
-        return [], np.zeros((0, 4))
+        return CropPlan([], np.zeros((0, 4)), np.zeros((0, 4)))
     boxes, visible = project_clusters(clusters, calib, frame_id)
+    standing = boxes if stand is None else project_clusters(clusters, calib, frame_id, stand=stand)[0]
     ok = person_sized(clusters, size_margin, min_points) & visible & (boxes[:, 3] - boxes[:, 1] <= max_box)
     if len(seen) and ok.any():
         ok &= coverage(boxes, np.asarray(seen, dtype=np.float64).reshape(-1, 4)).max(axis=1) < seen_cover
@@ -153,7 +174,7 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
     order = sorted(np.flatnonzero(ok), key=lambda i: (-round(float(fit[i]), 2), -clusters[int(i)].range))
     out: list[tuple[int, int, int, int]] = []
     for i in order:
-        win = square_window(boxes[i], margin, min_side, calib.image_width, calib.image_height)
+        win = square_window(standing[i], margin, min_side, calib.image_width, calib.image_height)
         if any(_inside(win, other) >= 0.8 for other in out):
             continue  # a crop already holds it, at that crop's scale
         out.append(win)
@@ -161,7 +182,7 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
             break
     # every person-sized cluster in view confirms a person found on it, whichever crop saw it
     guide = person_sized(clusters, size_margin, min_points) & visible
-    return out, boxes[guide].reshape(-1, 4)
+    return CropPlan(out, boxes[guide].reshape(-1, 4), standing[guide].reshape(-1, 4))
 
 
 def agrees(found: Sequence[Detection], guides: np.ndarray, grow: float = 0.0) -> list[Detection]:
@@ -178,6 +199,38 @@ def agrees(found: Sequence[Detection], guides: np.ndarray, grow: float = 0.0) ->
         c = np.array([(d.box[0] + d.box[2]) / 2.0, (d.box[1] + d.box[3]) / 2.0])
         if ((c >= lo) & (c <= hi)).all(axis=1).any():
             out.append(d)
+    return out
+
+
+def looks(plan: CropPlan, windows: Sequence[tuple[int, int, int, int]], weak: Sequence[Detection],
+          image_size: tuple[int, int], grow: float = 0.25, cover: float = 0.99) -> list[Look]:
+    """What the crops say of each person-sized cluster they held. For every standing box of
+    ``plan``, at least ``PERSON_ASPECT`` of its height wide and grown by ``grow`` of its
+    size each side and cut to the image (``image_size``: width, height), that lies
+    ``cover`` or more inside a window (x, y, side, side): the
+    best score of the crops' weak persons (:meth:`Detector.scan_windows` below the
+    threshold) whose centre lies inside it, 0 where none does, published with the plain
+    box. The widening is for a cluster that holds only a sliver of a person (the side a
+    neighbour leaves in view: on KITTI, a 9×50 px cluster of a person boxed 54 px wide);
+    the whole box inside the window, for a person the window's edge would cut (a cut box
+    is dropped)."""
+    guides, standing = plan.guides, plan.standing
+    if not len(guides) or not windows:
+        return []
+    win = np.array([(x, y, x + w, y + h) for x, y, w, h in windows], dtype=np.float64)
+    centre, size = (standing[:, :2] + standing[:, 2:]) / 2.0, standing[:, 2:] - standing[:, :2]
+    size[:, 0] = np.maximum(size[:, 0], PERSON_ASPECT * size[:, 1])  # a sliver of a person
+    lo = np.maximum(centre - (0.5 + grow) * size, 0.0)
+    hi = np.minimum(centre + (0.5 + grow) * size, np.array(image_size, dtype=np.float64))
+    held = coverage(np.hstack([lo, hi]), win).max(axis=1) >= cover
+    boxes = np.array([d.box for d in weak], dtype=np.float64).reshape(-1, 4)
+    scores = np.array([d.score for d in weak], dtype=np.float64)
+    centres = (boxes[:, :2] + boxes[:, 2:]) / 2.0
+    out = []
+    for k in np.flatnonzero(held):
+        inside = ((centres >= lo[k]) & (centres <= hi[k])).all(axis=1)
+        box = (float(guides[k, 0]), float(guides[k, 1]), float(guides[k, 2]), float(guides[k, 3]))
+        out.append(Look(box=box, score=float(scores[inside].max(initial=0.0))))
     return out
 
 

@@ -387,8 +387,15 @@ class Detector:
         batch dimension must be free), in full-image pixels, merged with NMS, best first.
         A box cut by a window edge inside the image is dropped (the object reaches beyond
         the window: the whole-frame pass sees it)."""
+        return self.scan_windows(image_bgr, windows)[0]
+
+    def scan_windows(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]],
+                     floor: float | None = None) -> tuple[list[Detection], list[Detection]]:
+        """:meth:`detect_windows`, and the same detections down to a score of ``floor`` (none
+        without it), window edges' cuts kept: how close the model came to a box where it
+        found none is evidence too. One inference for both."""
         if not windows:
-            return []
+            return [], []
         h, w = image_bgr.shape[:2]
         blobs, boxes_lb = [], []
         for x, y, ww, hh in windows:
@@ -396,12 +403,17 @@ class Detector:
             blobs.append(to_blob(net_img))
             boxes_lb.append(lb)
         outs = self.session.run(None, {self.input_name: np.concatenate(blobs)})
-        per_window = []
+        per_window, weak = [], []
+        low = None if floor is None else np.minimum(self.thresholds, floor)
         for k, lb in enumerate(boxes_lb):
             boxes, scores = decode_output(self.layout, [o[k : k + 1] for o in outs], len(self.names),
                                           self.anchors, self.input_hw)
-            per_window.append(select(lb.to_image(boxes), scores, self.thresholds))
-        return self._merge(per_window, windows, w, h)
+            boxes = lb.to_image(boxes)
+            per_window.append(select(boxes, scores, self.thresholds))
+            if low is not None:
+                weak.append(select(boxes, scores, low))
+        return (self._merge(per_window, windows, w, h),
+                self._merge(weak, windows, w, h) if low is not None else [])
 
     def _finish(self, boxes: np.ndarray, scores: np.ndarray, ids: np.ndarray, w: int, h: int
                 ) -> list[Detection]:
@@ -441,12 +453,13 @@ class Detector:
         return self._merge(per_window, windows[: len(per_window)], w, h)
 
     def _merge(self, per_window: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
-               windows: Sequence[tuple[int, int, int, int]], w: int, h: int) -> list[Detection]:
+               windows: Sequence[tuple[int, int, int, int]], w: int, h: int, cut: bool = True
+               ) -> list[Detection]:
         """Each window's selected (boxes, scores, ids) in full-image pixels, without the boxes
-        a window edge inside the image cuts, then NMS over all."""
+        a window edge inside the image cuts (with ``cut``), then NMS over all."""
         all_boxes, all_scores, all_ids = [], [], []
         for (boxes, best, ids), (x, y, ww, hh) in zip(per_window, windows, strict=True):
-            if (ww, hh) != (w, h):
+            if cut and (ww, hh) != (w, h):
                 ok = _inside_tile(boxes, ww, hh, x > 0, y > 0, x + ww < w, y + hh < h)
                 boxes, best, ids = boxes[ok], best[ok], ids[ok]
             boxes[:, [0, 2]] += x

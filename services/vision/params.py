@@ -64,7 +64,7 @@ class VisionParams(BaseModel):
     crop_max_box: float = Field(
         default=150.0, gt=0,
         description="clusters whose image box is taller are left to the whole-frame pass, px")
-    crop_max: int = Field(default=10, ge=1, le=64,
+    crop_max: int = Field(default=32, ge=1, le=64,
                           description="crops per frame at most (best size fit first)")
     crop_skip_seen: bool = Field(
         default=True, description="no crop for a cluster a whole-frame box already covers")
@@ -74,6 +74,18 @@ class VisionParams(BaseModel):
         default=0.0, ge=0,
         description="a crop's person counts only with its centre inside a person-sized cluster's image "
                     "box grown by this share of it each side (none: every box of the crop)")
+    crop_stand_height: float | None = Field(
+        default=1.8, gt=0,
+        description="a standing cluster's crop holds a whole person standing there, this tall, m: the "
+                    "LiDAR may see only their legs (none: the crop holds the cluster's own box)")
+    look_floor: float = Field(
+        default=0.02, gt=0, le=1,
+        description="crop candidates down to this score say how person-like a cluster looked "
+                    "(Detections.looks)")
+    look_grow: float = Field(
+        default=0.25, ge=0,
+        description="a crop's weak person says how person-like a cluster looked with its centre inside the "
+                    "cluster's image box grown by this share of it each side")
     crop_size_margin: float = Field(
         default=0.15, ge=0, le=1, description="the person size ranges are widened this much, m")
     crop_min_points: int = Field(default=10, ge=1, description="clusters with fewer points are not cropped")

@@ -103,14 +103,15 @@ class Detectors:
         """Tiles the last :meth:`detect` left out for its deadline."""
         return self.coco.shed
 
-    def detect_crops(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]]
-                     ) -> list[Detection]:
-        """Persons on the windows (x, y, side, side), one batch, in full-image pixels; none
-        without a crop model."""
+    def detect_crops(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]],
+                     floor: float | None = None) -> tuple[list[Detection], list[Detection]]:
+        """Persons on the windows (x, y, side, side), one batch, in full-image pixels, and the
+        same down to a score of ``floor`` (:meth:`Detector.scan_windows`); none without a crop
+        model."""
         if self.crops is None or not windows:
-            return []
-        return self.crops.crop_detector(self.crop_input, self.crop_threshold).detect_windows(
-            image_bgr, windows)
+            return [], []
+        return self.crops.crop_detector(self.crop_input, self.crop_threshold).scan_windows(
+            image_bgr, windows, floor)
 
 
 def build(params: VisionParams, coco: Path | None = None, person: Path | None = None,

@@ -12,6 +12,7 @@ import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -24,9 +25,10 @@ from common.messages import (
     Detections,
     FloorAssessment,
     Header,
+    Look,
     PointCloud,
 )
-from services.vision.crops import agrees, crop_plan, merge
+from services.vision.crops import agrees, crop_plan, looks, merge
 from services.vision.floor import FloorPlane, FloorResult, assess_floor, lidar_floor_mask
 from services.vision.frames import decode_image
 from services.vision.params import VisionParams
@@ -49,31 +51,40 @@ class FrameResult:
     crops_cut: bool = False  # the frame budget allowed fewer crops than crop_max (maybe none)
 
 
+class Crops(NamedTuple):
+    """What the LiDAR-guided crops of a frame gave."""
+
+    detections: list[Detection]  # the frame's, joined by the crops' persons
+    windows: list[Box2D]  # the crop windows (x1, y1, x2, y2)
+    looks: list[Look]  # each person-sized cluster the windows held, and how person-like it looked
+
+
 def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
                  detections: list[Detection], clusters: Clusters | None, calib: Calibration | None,
-                 limit: int | None = None) -> tuple[list[Detection], list[Box2D]]:
+                 limit: int | None = None) -> Crops:
     """The frame's detections joined by the person model's on LiDAR-guided crops
-    (:mod:`services.vision.crops`; the best ``limit`` of them at most), and the crop windows
-    (x1, y1, x2, y2); the detections unchanged without crops, clusters, a calibration of the
-    frame's size or a crop model."""
+    (:mod:`services.vision.crops`; the best ``limit`` of them at most), the crop windows and
+    the looks (:func:`services.vision.crops.looks`); the detections unchanged without
+    crops, clusters, a calibration of the frame's size or a crop model."""
     h, w = frame.shape[:2]
     if (not params.crops or getattr(detector, "crops", None) is None or clusters is None or calib is None
             or (calib.image_width, calib.image_height) != (w, h)):
-        return detections, []
-    windows, guides = crop_plan(clusters.clusters, calib, clusters.header.frame_id, margin=params.crop_margin,
-                           min_side=params.crop_min_side, max_box=params.crop_max_box,
-                           max_crops=params.crop_max, size_margin=params.crop_size_margin,
-                           min_points=params.crop_min_points,
-                           seen=[d.box for d in detections] if params.crop_skip_seen else (),
-                           seen_cover=params.crop_seen_cover)
-    windows = windows[:limit] if limit is not None else windows
+        return Crops(detections, [], [])
+    plan = crop_plan(clusters.clusters, calib, clusters.header.frame_id, margin=params.crop_margin,
+                     min_side=params.crop_min_side, max_box=params.crop_max_box,
+                     max_crops=params.crop_max, size_margin=params.crop_size_margin,
+                     min_points=params.crop_min_points,
+                     seen=[d.box for d in detections] if params.crop_skip_seen else (),
+                     seen_cover=params.crop_seen_cover, stand=params.crop_stand_height)
+    windows = plan.windows[:limit] if limit is not None else plan.windows
     if not windows:
-        return detections, []
-    found = detector.detect_crops(frame, windows)
+        return Crops(detections, [], [])
+    found, weak = detector.detect_crops(frame, windows, params.look_floor)
+    held = looks(plan, windows, weak, (w, h), params.look_grow)
     if params.crop_agree is not None:
-        found = agrees(found, guides, params.crop_agree)
+        found = agrees(found, plan.guides, params.crop_agree)
     boxes = [(float(x), float(y), float(x + s), float(y + t)) for x, y, s, t in windows]
-    return merge(detections, found, params.iou_threshold), boxes
+    return Crops(merge(detections, found, params.iou_threshold), boxes, held)
 
 
 #: A LiDAR whose newest Clusters are older than this (sensor time) than the frame is not
@@ -211,7 +222,7 @@ class Vision:
         t0 = time.perf_counter()
         detections = self.detector.detect(frame, deadline)
         infer_ms = (time.perf_counter() - t0) * 1e3
-        windows: list[Box2D] = []
+        crops = Crops(detections, [], [])
         crop_ms, waited, cut = 0.0, False, False
         if (self.params.crops and getattr(self.detector, "crops", None) is not None
                 and self.calibration is not None):
@@ -224,15 +235,15 @@ class Vision:
             cut = limit is not None and limit < self.params.crop_max
             t1 = time.perf_counter()
             if limit != 0:
-                detections, windows = guided_crops(self.detector, self.params, frame, detections,
-                                                   clusters, self.calibration, limit)
+                crops = guided_crops(self.detector, self.params, frame, detections, clusters,
+                                     self.calibration, limit)
             crop_ms = (time.perf_counter() - t1) * 1e3
-            if windows:
-                one = crop_ms / 1e3 / len(windows)
+            if crops.windows:
+                one = crop_ms / 1e3 / len(crops.windows)
                 self._crop_s = one if self._crop_s is None else 0.7 * self._crop_s + 0.3 * one
-        det_msg = Detections(header=header, image_width=w, image_height=h, detections=detections,
+        det_msg = Detections(header=header, image_width=w, image_height=h, detections=crops.detections,
                              quality=quality, model=self.detector.model_name,
-                             inference_ms=infer_ms + crop_ms, crops=windows)
+                             inference_ms=infer_ms + crop_ms, crops=crops.windows, looks=crops.looks)
         shed = self.detector.shed
         if not self.params.floor:
             return FrameResult(det_msg, None, frame, None, infer_ms + crop_ms, crop_ms, waited, shed, cut)

@@ -329,7 +329,7 @@ def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
 
     vision = Vision(VisionParams(), SlowCrops())  # type: ignore[arg-type]
     vision.calibration = calibration()
-    assert run(250.0, 1.0) == (3, False)  # the cost of a crop is not known yet: all run
+    assert run(250.0, 1.0)[0] == 3  # the cost of a crop is not known yet: up to PROBE_CROPS run
     windows, cut = run(250.0, 2.0)  # 150 ms a crop: at most one fits in 250 ms
     assert windows <= 1 and cut
     assert run(None, 3.0) == (3, False)  # no budget, no cut

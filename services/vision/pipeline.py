@@ -87,6 +87,9 @@ def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
     return Crops(merge(detections, found, params.iou_threshold), boxes, held)
 
 
+#: Crops a frame with a budget runs before one crop's cost is known.
+PROBE_CROPS = 4
+
 #: A LiDAR whose newest Clusters are older than this (sensor time) than the frame is not
 #: waited for.
 LIVE_S = 1.0
@@ -195,11 +198,14 @@ class Vision:
 
     def _crop_limit(self, deadline: float | None) -> int | None:
         """How many crops still fit before ``deadline`` at the measured cost of one (none
-        without a deadline; all until a cost is measured). While none fits the cost is
-        taken 10 % lower each frame, so one measured in a burst of load cannot keep the
-        crops off for good: a crop runs again and measures anew."""
-        if deadline is None or self._crop_s is None:
+        without a deadline; ``PROBE_CROPS`` until a cost is measured: the first batch of a
+        size also pays onnxruntime's set-up, 0.7 s for 32 crops on KITTI). While none fits
+        the cost is taken 10 % lower each frame, so one measured in a burst of load cannot
+        keep the crops off for good: a crop runs again and measures anew."""
+        if deadline is None:
             return None
+        if self._crop_s is None:
+            return PROBE_CROPS
         n = max(0, int((deadline - time.perf_counter()) / self._crop_s))
         if n == 0:
             self._crop_s *= 0.9

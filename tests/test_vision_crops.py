@@ -246,6 +246,10 @@ def test_guided_crops_needs_clusters_a_calibration_of_the_frames_size_and_the_se
     x1, y1, x2, y2 = windows[0]
     assert (x1, y1, x2 - x1, y2 - y1) == fake.windows[0]
     assert [k.score for k in seen] == [0.7]  # the crop's person stands on the cluster
+    over = image_box(calib, cl.clusters[0], grow=2)
+    car = Detection(class_id=2, label="car", role="obstacle", score=0.9, box=over)
+    assert len(guided_crops(det, VisionParams(), frame, [car], cl, calib).windows) == 1  # a car says nothing
+    assert guided_crops(det, VisionParams(), frame, [person(over, 0.9)], cl, calib).windows == []  # seen
     assert guided_crops(det, VisionParams(crops=False), frame, [], cl, calib) == ([], [], [])
     assert guided_crops(det, VisionParams(), frame, [], None, calib) == ([], [], [])
     small = np.zeros((H // 2, W // 2, 3), np.uint8)

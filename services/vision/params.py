@@ -67,7 +67,7 @@ class VisionParams(BaseModel):
     crop_max: int = Field(default=32, ge=1, le=64,
                           description="crops per frame at most (best size fit first)")
     crop_skip_seen: bool = Field(
-        default=True, description="no crop for a cluster a whole-frame box already covers")
+        default=True, description="no crop for a cluster a whole-frame person box already covers")
     crop_seen_cover: float = Field(
         default=0.8, gt=0, le=1, description="a cluster's image box this much inside a box is covered")
     crop_agree: float | None = Field(

@@ -74,7 +74,7 @@ def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
                      min_side=params.crop_min_side, max_box=params.crop_max_box,
                      max_crops=params.crop_max, size_margin=params.crop_size_margin,
                      min_points=params.crop_min_points,
-                     seen=[d.box for d in detections] if params.crop_skip_seen else (),
+                     seen=[d.box for d in detections if d.role == "victim"] if params.crop_skip_seen else (),
                      seen_cover=params.crop_seen_cover, stand=params.crop_stand_height)
     windows = plan.windows[:limit] if limit is not None else plan.windows
     if not windows:

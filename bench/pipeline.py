@@ -95,27 +95,37 @@ class Capture:
 
 
 def live_vs_offline(root: Path, capture: Capture, config: Path | None) -> dict[str, Any] | None:
-    """camera+lidar accuracy live and offline (``sarbot eval fusion``) on the same folder."""
+    """camera+lidar accuracy live and offline (``sarbot eval fusion``) on the same folder, and
+    the persons' recall and precision both ways (live, the close looks exist only where the
+    frame budget left time for crops)."""
     from evaluation.fusion import Criteria, evaluate, frame_inputs, live_scores, overall
+    from services.fusion.service import FusionSettings
     from services.vision.service import VisionSettings
 
     if not (root / "label_2").is_dir():
         return None
     from services.vision.persons import build
 
-    vision = VisionSettings.load(["--config", str(config)] if config else [], service="vision")
+    flags = ["--config", str(config)] if config else []
+    vision = VisionSettings.load(flags, service="vision")
+    fusion = FusionSettings.load(flags, service="fusion")
     detector = build(vision.params, vision.model)  # the service's detectors, crops included
     crit = Criteria()
-    offline = overall(evaluate(frame_inputs(root, detector, crit, vision=vision.params),
-                               criteria=crit)["camera+lidar"])
+    offline = evaluate(frame_inputs(root, detector, crit, vision=vision.params), fusion.params,
+                       criteria=crit)["camera+lidar"]
     published = capture.published()
-    live = overall(live_scores(root, published, crit))
-    off_acc = offline.hits / offline.n if offline.n else None
-    live_acc = live.hits / live.n if live.n else None
+    live = live_scores(root, published, crit)
+    off, on = overall(offline), overall(live)
+    off_acc = off.hits / off.n if off.n else None
+    live_acc = on.hits / on.n if on.n else None
+    keep = ("n", "hits", "accuracy", "precision", "fp")
+    persons = {k: {m: v for m, v in s["persons"].as_dict().items() if m in keep}
+               for k, s in (("offline", offline), ("live", live))}
     return {"offline_accuracy": None if off_acc is None else round(off_acc, 4),
             "live_accuracy": None if live_acc is None else round(live_acc, 4),
-            "offline_objects": offline.n, "live_objects": live.n, "live_frames_scored": len(published),
-            "difference": None if off_acc is None or live_acc is None else round(live_acc - off_acc, 4)}
+            "offline_objects": off.n, "live_objects": on.n, "live_frames_scored": len(published),
+            "difference": None if off_acc is None or live_acc is None else round(live_acc - off_acc, 4),
+            "persons": persons}
 
 
 def run(folder: Path, rate: float, seconds: float, warmup: float, config: Path | None,

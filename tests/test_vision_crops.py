@@ -340,3 +340,7 @@ def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
     vision._crop_s = 2.0  # a cost measured in a burst of load: no crop fits 250 ms ...
     frames = [run(250.0, 4.0 + k)[0] for k in range(40)]
     assert frames[0] == 0 and max(frames) >= 1  # ... until the estimate comes down and a crop runs
+    # frames whose whole pass alone overran the budget lowered the estimate to next to
+    # nothing: the first frame with time left runs one crop to measure, not all of them
+    vision._crop_s, vision._crop_guess = 1e-6, True
+    assert run(250.0, 50.0)[0] == 1

@@ -151,6 +151,7 @@ class Vision:
         self.clusters = ClusterBuffer()
         self._lock = threading.Lock()
         self._crop_s: float | None = None  # one crop's share of a batch's time, smoothed
+        self._crop_guess = False  # _crop_s was lowered since the last measurement
 
     def set_clusters(self, clusters: Clusters) -> None:
         """The lidar service's Clusters: its ground plane (with ``lidar_floor``), and the
@@ -201,7 +202,9 @@ class Vision:
         without a deadline; ``PROBE_CROPS`` until a cost is measured: the first batch of a
         size also pays onnxruntime's set-up, 0.7 s for 32 crops on KITTI). While none fits
         the cost is taken 10 % lower each frame, so one measured in a burst of load cannot
-        keep the crops off for good: a crop runs again and measures anew."""
+        keep the crops off for good: one crop runs again and measures anew (one: an
+        estimate lowered that way says nothing of what 32 crops cost; measured, letting
+        it run as many as it allowed made frames of 0.6–1 s)."""
         if deadline is None:
             return None
         if self._crop_s is None:
@@ -209,7 +212,8 @@ class Vision:
         n = max(0, int((deadline - time.perf_counter()) / self._crop_s))
         if n == 0:
             self._crop_s *= 0.9
-        return n
+            self._crop_guess = True
+        return min(n, 1) if self._crop_guess else n
 
     def process(self, msg: CompressedImage, seq: int) -> FrameResult:
         """One frame → detections and floor; :class:`ImageError` if the payload is no image.
@@ -247,6 +251,7 @@ class Vision:
             if crops.windows:
                 one = crop_ms / 1e3 / len(crops.windows)
                 self._crop_s = one if self._crop_s is None else 0.7 * self._crop_s + 0.3 * one
+                self._crop_guess = False
         det_msg = Detections(header=header, image_width=w, image_height=h, detections=crops.detections,
                              quality=quality, model=self.detector.model_name,
                              inference_ms=infer_ms + crop_ms, crops=crops.windows, looks=crops.looks)

@@ -25,6 +25,7 @@ from common.messages import (
     Detections,
     FloorAssessment,
     Header,
+    ImageQuality,
     Look,
     PointCloud,
 )
@@ -218,9 +219,10 @@ class Vision:
     def process(self, msg: CompressedImage, seq: int) -> FrameResult:
         """One frame → detections and floor; :class:`ImageError` if the payload is no image.
 
-        Within ``frame_budget_ms`` from the call: the whole-frame pass always runs; tiles,
-        the wait for the frame's clusters and the crops only as far as the budget allows
-        (a late frame is one fusion cannot use)."""
+        Within ``frame_budget_ms`` from the call: the floor and the whole-frame pass always
+        run, first; tiles, the wait for the frame's clusters and the crops only as far as
+        the budget allows (a late frame is one fusion cannot use; measured, with the floor
+        last the frames took 115 ms at p50 on a 100 ms budget and the camera dropped 15 %)."""
         start = time.perf_counter()
         budget = self.params.frame_budget_ms
         deadline = None if budget is None else start + budget / 1e3
@@ -229,6 +231,7 @@ class Vision:
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id, seq=seq,
                         robot_id=msg.header.robot_id)
         quality = assess(frame, self.params.quality)
+        floor = self._floor(frame, header, quality) if self.params.floor else None
         t0 = time.perf_counter()
         detections = self.detector.detect(frame, deadline)
         infer_ms = (time.perf_counter() - t0) * 1e3
@@ -256,11 +259,14 @@ class Vision:
                              quality=quality, model=self.detector.model_name,
                              inference_ms=infer_ms + crop_ms, crops=crops.windows, looks=crops.looks)
         shed = self.detector.shed
-        if not self.params.floor:
-            return FrameResult(det_msg, None, frame, None, infer_ms + crop_ms, crop_ms, waited, shed, cut)
+        return FrameResult(det_msg, floor.message(header, w, h) if floor is not None else None, frame, floor,
+                           infer_ms + crop_ms, crop_ms, waited, shed, cut)
+
+    def _floor(self, frame: np.ndarray, header: Header, quality: ImageQuality) -> FloorResult:
+        """The floor of a frame: from the image and the LiDAR's ground points, from the
+        LiDAR alone on a dark or smoky frame."""
+        h, w = frame.shape[:2]
         use_image = not (quality.degraded and quality.reason in ("dark", "smoke"))
-        floor = assess_floor(frame, (w, h), self.params.floor_config,
-                             lidar_mask=self._lidar_mask(msg.header.stamp, (w, h)),
-                             plane=self._plane(), use_image=use_image)
-        return FrameResult(det_msg, floor.message(header, w, h), frame, floor, infer_ms + crop_ms,
-                           crop_ms, waited, shed, cut)
+        return assess_floor(frame, (w, h), self.params.floor_config,
+                            lidar_mask=self._lidar_mask(header.stamp, (w, h)),
+                            plane=self._plane(), use_image=use_image)

@@ -11,7 +11,9 @@ stamp to the report stored at the center (p50/p99, the center's ``sensor_to_stor
 frames dropped by policy per service and subscription,
 each service's CPU % over the window and peak RSS, per-stage timings (p50, p99 ms), the
 load of the machine, and ``live_vs_offline``: the camera+lidar accuracy of what the live
-pipeline published beside ``sarbot eval fusion``'s offline figure on the same folder.
+pipeline published beside ``sarbot eval fusion``'s offline figure on the same folder
+(live, each frame's messages averaged, so that every frame weighs once as offline;
+``live_accuracy_per_message`` weighs frames as often as they were fused).
 
 The detector is the vision service's setting: ``--config FILE`` (``services: {vision:
 {model: ...}}``) is handed to every service, as ``sarbot up --config`` would.
@@ -98,6 +100,7 @@ def live_vs_offline(root: Path, capture: Capture, config: Path | None) -> dict[s
     """camera+lidar accuracy live and offline (``sarbot eval fusion``) on the same folder, and
     the persons' recall and precision both ways (live, the close looks exist only where the
     frame budget left time for crops)."""
+    from common.datasets.kitti import iter_object_frames
     from evaluation.fusion import Criteria, evaluate, frame_inputs, live_scores, overall
     from services.fusion.service import FusionSettings
     from services.vision.service import VisionSettings
@@ -115,15 +118,19 @@ def live_vs_offline(root: Path, capture: Capture, config: Path | None) -> dict[s
                        criteria=crit)["camera+lidar"]
     published = capture.published()
     live = live_scores(root, published, crit)
-    off, on = overall(offline), overall(live)
+    off, per_message = overall(offline), overall(live.messages)
     off_acc = off.hits / off.n if off.n else None
-    live_acc = on.hits / on.n if on.n else None
+    live_acc = live.frames["overall"]["accuracy"]
     keep = ("n", "hits", "accuracy", "precision", "fp")
-    persons = {k: {m: v for m, v in s["persons"].as_dict().items() if m in keep}
-               for k, s in (("offline", offline), ("live", live))}
+    persons = {"offline": {m: v for m, v in offline["persons"].as_dict().items() if m in keep},
+               "live": live.frames["persons"]}
     return {"offline_accuracy": None if off_acc is None else round(off_acc, 4),
-            "live_accuracy": None if live_acc is None else round(live_acc, 4),
-            "offline_objects": off.n, "live_objects": on.n, "live_frames_scored": len(published),
+            "live_accuracy": live_acc,
+            "live_accuracy_per_message":
+                round(per_message.hits / per_message.n, 4) if per_message.n else None,
+            "offline_objects": off.n, "live_objects": per_message.n, "live_messages_scored": len(published),
+            "frames": {"offline": sum(1 for f in iter_object_frames(root) if f.label_path is not None),
+                       "live": live.frames_scored},
             "difference": None if off_acc is None or live_acc is None else round(live_acc - off_acc, 4),
             "persons": persons}
 

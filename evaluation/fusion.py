@@ -53,6 +53,7 @@ from common.progress import track
 from evaluation.kitti import Target
 from evaluation.lidar import frame_truth, why_lost
 from evaluation.score3d import (
+    GROUPS,
     HEADER,
     PERSON_CLASSES,
     SHAPE_TO_KITTI,
@@ -244,26 +245,57 @@ def evaluate(inputs: Iterable[FrameInputs], params: FusionParams | None = None,
     return scores
 
 
+@dataclass
+class LiveScores:
+    """camera+lidar scores of what a live pipeline published (:func:`live_scores`)."""
+
+    messages: dict[str, ClassScore]  # every message scored: a frame weighs as often as it was fused
+    frames: dict[str, dict[str, float | None]]  # each frame's messages averaged: every frame weighs once
+    frames_scored: int  # distinct frames among the messages
+
+
+def frame_mean(per_frame: Sequence[tuple[dict[str, ClassScore], int]]) -> dict[str, dict[str, float | None]]:
+    """Per group (and ``overall``): n, hits and fp summed over frames, each frame's counts
+    divided by its number of messages; accuracy and precision from those sums."""
+    out: dict[str, dict[str, float | None]] = {}
+    for g in [*GROUPS, "overall"]:
+        n = hits = fp = 0.0
+        for scores, m in per_frame:
+            s = overall(scores) if g == "overall" else scores[g]
+            n, hits, fp = n + s.n / m, hits + s.hits / m, fp + s.fp / m
+        out[g] = {"n": round(n, 2), "hits": round(hits, 2), "fp": round(fp, 2),
+                  "accuracy": round(hits / n, 4) if n else None,
+                  "precision": round(hits / (hits + fp), 4) if hits + fp else None}
+    return out
+
+
 def live_scores(root: Path, published: Iterable[tuple[int, FusedObjects, Sequence[Detection]]],
-                criteria: Criteria | None = None) -> dict[str, ClassScore]:
+                criteria: Criteria | None = None) -> LiveScores:
     """camera+lidar scores of what a live pipeline published while replaying ``root``.
 
     Each item is (the number of LiDAR points of the scan it was fused from, the
     FusedObjects, the frame's detections or none): KITTI scans differ in point count, which
     names the frame without trusting stamps. Scored as :func:`evaluate` scores its
-    ``camera+lidar`` run, so the two are comparable (``bench/pipeline.py``: live = offline).
-    """
+    ``camera+lidar`` run, so the two are comparable (``bench/pipeline.py``: live = offline),
+    once per message and per frame: a loop replays its frames unevenly (measured on
+    kitti/more: 0.30 labelled persons per fused message against 0.45 per frame), so only
+    :attr:`LiveScores.frames` weighs every frame once, as offline does."""
     crit = criteria or Criteria()
     frames: dict[int, FrameTruth] = {}
     for frame in iter_object_frames(root):
         if frame.label_path is not None:
             points = frame.points()
             frames[len(points)] = frame_truth(frame, points, crit)
-    scores = new_scores()
+    messages = new_scores()
+    per_frame: dict[int, tuple[dict[str, ClassScore], int]] = {}
     for n_points, fused, dets in published:
         if n_points in frames:
-            score_frame(frames[n_points], predictions(fused.objects, dets), scores, crit)
-    return scores
+            preds = predictions(fused.objects, dets)
+            score_frame(frames[n_points], preds, messages, crit)
+            one, m = per_frame.get(n_points, (new_scores(), 0))
+            score_frame(frames[n_points], preds, one, crit)
+            per_frame[n_points] = (one, m + 1)
+    return LiveScores(messages, frame_mean(list(per_frame.values())), len(per_frame))
 
 
 def report(scores: dict[str, dict[str, ClassScore]], explain: bool = False) -> dict[str, Any]:

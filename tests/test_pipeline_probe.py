@@ -66,5 +66,9 @@ def test_live_scores_name_the_frame_by_its_point_count() -> None:
     frame = next(f for f in iter_object_frames(root) if f.label_path is not None)
     n = len(frame.points())
     empty = FusedObjects(header=Header(stamp=1.0))
-    scores = overall(live_scores(root, [(n, empty, []), (n + 10**7, empty, [])], Criteria()))
-    assert scores.n > 0 and scores.hits == 0  # one frame scored (nothing found), the other unknown
+    live = live_scores(root, [(n, empty, []), (n, empty, []), (n + 10**7, empty, [])], Criteria())
+    scores = overall(live.messages)
+    assert scores.n > 0 and scores.hits == 0  # one frame scored twice (nothing found), the other unknown
+    assert live.frames_scored == 1
+    assert live.frames["overall"]["n"] == pytest.approx(scores.n / 2)  # each frame weighs once
+    assert live.frames["overall"]["accuracy"] == 0.0

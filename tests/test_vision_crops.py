@@ -344,3 +344,33 @@ def test_the_frame_budget_cuts_the_crops_to_what_still_fits() -> None:
     # nothing: the first frame with time left runs one crop to measure, not all of them
     vision._crop_s, vision._crop_guess = 1e-6, True
     assert run(250.0, 50.0)[0] == 1
+
+
+def test_the_floor_runs_first_and_a_late_detector_cannot_shed_it(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The floor is part of every frame; what the budget sheds comes after it (measured: with
+    the floor after the crops, frames took 115 ms at p50 on the 100 ms budget)."""
+    from services.vision import pipeline
+
+    calls: list[str] = []
+    real = pipeline.assess_floor
+
+    def floor(*args: Any, **kwargs: Any) -> Any:
+        calls.append("floor")
+        return real(*args, **kwargs)
+
+    class Late(SlowCrops):
+        def detect(self, image: np.ndarray, deadline: float | None = None) -> list[Detection]:
+            calls.append("detect")
+            time.sleep(0.12)  # past the whole 100 ms budget
+            return []
+
+    monkeypatch.setattr(pipeline, "assess_floor", floor)
+    ok, jpeg = cv2.imencode(".jpg", np.full((H, W, 3), 120, np.uint8))
+    assert ok
+    vision = Vision(VisionParams(frame_budget_ms=100.0), Late())  # type: ignore[arg-type]
+    vision.calibration = calibration()
+    vision.clusters.add(clusters_at(1.0, [cluster(20.0, 0.0)]))
+    r = vision.process(CompressedImage(header=Header(stamp=1.0), width=W, height=H, data=jpeg.tobytes()), 0)
+    assert calls == ["floor", "detect"]
+    assert r.floor is not None and r.floor.header.stamp == 1.0
+    assert r.detections.crops == []  # no time was left for a crop

@@ -200,17 +200,18 @@ class Vision:
 
     def _crop_limit(self, deadline: float | None) -> int | None:
         """How many crops still fit before ``deadline`` at the measured cost of one (none
-        without a deadline; ``PROBE_CROPS`` until a cost is measured: the first batch of a
-        size also pays onnxruntime's set-up, 0.7 s for 32 crops on KITTI). While none fits
+        without a deadline; ``PROBE_CROPS`` until a cost is measured, if any time is left: the
+        first batch of a size also pays onnxruntime's set-up, 0.7 s for 32 crops on KITTI). While none fits
         the cost is taken 10 % lower each frame, so one measured in a burst of load cannot
         keep the crops off for good: one crop runs again and measures anew (one: an
         estimate lowered that way says nothing of what 32 crops cost; measured, letting
         it run as many as it allowed made frames of 0.6–1 s)."""
         if deadline is None:
             return None
+        left = deadline - time.perf_counter()
         if self._crop_s is None:
-            return PROBE_CROPS
-        n = max(0, int((deadline - time.perf_counter()) / self._crop_s))
+            return PROBE_CROPS if left > 0 else 0
+        n = max(0, int(left / self._crop_s))
         if n == 0:
             self._crop_s *= 0.9
             self._crop_guess = True

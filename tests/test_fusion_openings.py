@@ -288,3 +288,21 @@ def test_fusion_reports_doors_from_the_scan_alone() -> None:
     assert labels[:2] == [("door", "CLOSED", False), ("gap", "OPEN", True)]
     assert abs(reports[0][2] - DOOR) <= 0.05 and abs(reports[1][2] - 0.8) <= 0.05
     assert len(reports) >= 3 and abs(reports[-1][2] - DOOR) <= 0.05  # the wider doorway, again
+
+
+def test_a_wall_pair_line_from_sums_is_the_fit_of_the_joined_points() -> None:
+    """The opening search fits each pair of wall segments from their points' sums."""
+    from services.fusion.openings import _Moments, _tls
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        yaw, off = rng.uniform(-np.pi, np.pi), rng.uniform(0.5, 15.0)
+        normal = np.array([np.cos(yaw), np.sin(yaw)])
+        along = np.array([-normal[1], normal[0]])
+        a = off * normal + np.outer(rng.uniform(-3.0, -0.5, 30), along) + rng.normal(0, 0.01, (30, 2))
+        b = off * normal + np.outer(rng.uniform(0.5, 3.0, 25), along) + rng.normal(0, 0.01, (25, 2))
+        n, o = (_Moments.of(a) + _Moments.of(b)).line()
+        n_ref, o_ref = _tls(np.concatenate([a, b]))
+        np.testing.assert_allclose(n, n_ref, atol=1e-9)
+        assert o == pytest.approx(o_ref, abs=1e-9) and o >= 0.0
+        np.testing.assert_allclose(_Moments.of(a).line()[0], _tls(a)[0], atol=1e-9)

@@ -138,6 +138,40 @@ def _tls(xy: np.ndarray) -> tuple[np.ndarray, float]:
     return (-n, -off) if off < 0 else (n, off)
 
 
+@dataclass(frozen=True)
+class _Moments:
+    """Sums over a point set (count, x, y, x², y², xy): the total-least-squares line of two
+    sets joined comes from theirs, without joining the points (the opening search tries
+    some 170 pairs of wall segments a scan; with a fit of the joined points per pair, the
+    pairs were half the search's time)."""
+
+    n: int
+    x: float
+    y: float
+    xx: float
+    yy: float
+    xy: float
+
+    @classmethod
+    def of(cls, pts: np.ndarray) -> _Moments:
+        sx, sy = pts.sum(axis=0)
+        sq = (pts * pts).sum(axis=0)
+        return cls(len(pts), float(sx), float(sy), float(sq[0]), float(sq[1]), float(pts[:, 0] @ pts[:, 1]))
+
+    def __add__(self, o: _Moments) -> _Moments:
+        return _Moments(self.n + o.n, self.x + o.x, self.y + o.y, self.xx + o.xx, self.yy + o.yy,
+                        self.xy + o.xy)
+
+    def line(self) -> tuple[np.ndarray, float]:
+        """:func:`_tls` of the points summed."""
+        cx, cy = self.x / self.n, self.y / self.n
+        sxx, syy, sxy = self.xx - self.x * cx, self.yy - self.y * cy, self.xy - self.x * cy
+        yaw = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+        n = np.array([-math.sin(yaw), math.cos(yaw)])
+        off = float(n[0] * cx + n[1] * cy)
+        return (-n, -off) if off < 0 else (n, off)
+
+
 def fit_line(xy: np.ndarray, tolerance: float, max_samples: int = 40,
              side: np.ndarray | None = None) -> Line | None:
     """The best-supported straight line through the points (RANSAC over point pairs of an
@@ -440,21 +474,22 @@ def _wall_end(on: np.ndarray, k: int, step: int, stop: int) -> int | None:
         k = ahead[0]
 
 
-def _gap(beams: Beams, a: np.ndarray, b: np.ndarray, order: np.ndarray, position: dict[int, int],
-         params: FusionParams, robot_width: float) -> Opening | None:
-    """The opening between wall segments ``a`` and ``b`` (``order``: the searched beams in
-    angle order, ``position`` a beam's place in it), if they are one straight wall with a
-    passage between them. Its edges are the jambs: the wall's end beams on each side."""
+def _gap(beams: Beams, a: np.ndarray, b: np.ndarray, moments: tuple[_Moments, _Moments], order: np.ndarray,
+         position: dict[int, int], params: FusionParams, robot_width: float) -> Opening | None:
+    """The opening between wall segments ``a`` and ``b`` (``moments``: their points' sums;
+    ``order``: the searched beams in angle order, ``position`` a beam's place in it), if they
+    are one straight wall with a passage between them. Its edges are the jambs: the wall's
+    end beams on each side."""
     walls = np.concatenate([a, b])
     pts = beams.xy[walls]
-    n, off = _tls(pts)
+    n, off = (moments[0] + moments[1]).line()
     if np.abs(pts @ n - off).max() > 2.0 * params.wall_tolerance:
         return None
     direction = np.array([-n[1], n[0]])
     along = pts @ direction
     if min(np.ptp(along[:len(a)]), np.ptp(along[len(a):])) < params.gap_min_wall_length:
         return None
-    if any(abs(_tls(part)[0] @ direction) > MAX_WALL_TURN for part in (pts[:len(a)], pts[len(a):])):
+    if any(abs(m.line()[0] @ direction) > MAX_WALL_TURN for m in moments):
         return None  # two walls (or a wall and a thing's face) meeting at an angle
     line = Line(n, off, 0.0, len(walls))
     first = position[int(a[0])]
@@ -515,12 +550,14 @@ def wall_gaps(beams: Beams, params: FusionParams, robot_width: float,
     out: list[Opening] = []
     for idx in _orders(beams, in_view):
         segs = segments(beams, idx, params.wall_tolerance, params.gap_min_wall_beams)
+        moments = [_Moments.of(beams.xy[seg]) for seg in segs]
         position = {int(b): k for k, b in enumerate(idx)}
         si = 0
         while si < len(segs):
             nxt = si + 1
             for sj in range(si + 1, min(len(segs), si + 1 + GAP_LOOKAHEAD)):
-                o = _gap(beams, segs[si], segs[sj], idx, position, params, robot_width)
+                o = _gap(beams, segs[si], segs[sj], (moments[si], moments[sj]), idx, position, params,
+                         robot_width)
                 if o is not None:
                     _add(out, o, exclude)
                     nxt = sj

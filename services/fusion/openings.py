@@ -548,6 +548,7 @@ def wall_gaps(beams: Beams, params: FusionParams, robot_width: float,
     ``exclude`` holds (right, left) angle intervals already explained by door boxes.
     """
     out: list[Opening] = []
+    tried: dict[tuple[int, ...], Opening | None] = {}  # the second order repeats most pairs
     for idx in _orders(beams, in_view):
         segs = segments(beams, idx, params.wall_tolerance, params.gap_min_wall_beams)
         moments = [_Moments.of(beams.xy[seg]) for seg in segs]
@@ -556,14 +557,23 @@ def wall_gaps(beams: Beams, params: FusionParams, robot_width: float,
         while si < len(segs):
             nxt = si + 1
             for sj in range(si + 1, min(len(segs), si + 1 + GAP_LOOKAHEAD)):
-                o = _gap(beams, segs[si], segs[sj], (moments[si], moments[sj]), idx, position, params,
-                         robot_width)
+                key = (*_ends(segs[si]), *_ends(segs[sj]))
+                if key not in tried:
+                    tried[key] = _gap(beams, segs[si], segs[sj], (moments[si], moments[sj]), idx, position,
+                                      params, robot_width)
+                o = tried[key]
                 if o is not None:
                     _add(out, o, exclude)
                     nxt = sj
                     break
             si = nxt
     return out
+
+
+def _ends(beams_idx: np.ndarray) -> tuple[int, int, int]:
+    """A contiguous piece of a search order named by its first and last beam and length:
+    the same piece in both orders of an all-round search gives the same result."""
+    return int(beams_idx[0]), int(beams_idx[-1]), len(beams_idx)
 
 
 def _true_runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -581,9 +591,11 @@ def recessed_doors(beams: Beams, params: FusionParams, exclude: Sequence[tuple[f
     """
     m = params.gap_min_wall_beams
     out: list[Opening] = []
+    seen: set[tuple[int, int, int]] = set()  # the second order repeats most runs
     for run in (r for idx in _orders(beams, in_view) for r in runs(beams, idx)):
-        if len(run) < 2 * m + 3:
+        if len(run) < 2 * m + 3 or _ends(run) in seen:
             continue
+        seen.add(_ends(run))
         pts = beams.xy[run]
         line = fit_line(pts, params.jamb_tolerance)
         if line is None or line.inliers < 2 * m:

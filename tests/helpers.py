@@ -88,6 +88,15 @@ def endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
+def require(path: Path) -> Path:
+    """``path`` of the real data; skip when it is absent, fail under CI."""
+    if not path.exists():
+        if CI:
+            pytest.fail(f"{path} is missing")
+        pytest.skip(f"{path} is missing (set SARBOT_DATA)")
+    return path
+
+
 def installed_model() -> Path:
     """The installed ONNX model; skip (or fail under CI) when it is not installed."""
     try:

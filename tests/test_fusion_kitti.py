@@ -12,6 +12,7 @@ from common.datasets.kitti import iter_object_frames
 from common.messages import Detection
 from evaluation.fusion import Criteria, evaluate, frame_inputs, report
 from services.fusion.core import Fusion
+from tests.helpers import installed_model
 
 Detect = Callable[[np.ndarray], list[Detection]]
 
@@ -19,14 +20,9 @@ Detect = Callable[[np.ndarray], list[Detection]]
 @pytest.fixture(scope="module")
 def detect() -> Detect:
     from services.vision.detector import Detector
-    from services.vision.models import ModelError, model_path
     from services.vision.params import VisionParams
 
-    try:
-        path = model_path()
-    except ModelError as exc:
-        pytest.skip(str(exc))
-    return Detector(path, VisionParams().detector_config()).detect
+    return Detector(installed_model(), VisionParams().detector_config()).detect
 
 
 def kitti(data: Path) -> Path:

@@ -10,6 +10,7 @@ from services.fusion.openings import prepare
 from services.fusion.params import FusionParams
 from services.fusion.scan2d import locate_box, scan_objects
 from services.vision.detector import Detector
+from tests.helpers import installed_model
 from tests.test_fusion_openings import corridor_wall
 from tests.test_fusion_support import calibration, door_box, ray_scan
 
@@ -35,13 +36,9 @@ def test_locate_box_takes_the_nearest_returns_in_the_box() -> None:
 
 @pytest.fixture(scope="module")
 def detector() -> Detector:
-    from services.vision.models import ModelError, model_path
     from services.vision.params import VisionParams
 
-    try:
-        return Detector(model_path(), VisionParams().detector_config())
-    except ModelError as exc:
-        pytest.skip(str(exc))
+    return Detector(installed_model(), VisionParams().detector_config())
 
 
 def test_synthetic_site_doors_and_table(detector: Detector) -> None:

@@ -11,6 +11,7 @@ import pytest
 from common.datasets.kitti import iter_object_frames
 from evaluation.lidar import CLASSES, main
 from services.lidar.pipeline import process
+from tests.helpers import require
 
 
 def test_the_pedestrian_of_frame_000000_is_found_within_1_m(data: Path) -> None:
@@ -44,9 +45,7 @@ def test_eval_json_has_exactly_the_promised_shape_and_meets_the_target(
 def test_eval_of_two_folders_reports_each_and_pooled_and_explains_misses(
     data: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    one, two = data / "kitti" / "object", data / "kitti" / "more"
-    if not two.is_dir():
-        pytest.skip("kitti/more is absent")
+    one, two = data / "kitti" / "object", require(data / "kitti" / "more")
     assert main([str(one), str(two), "--json", "--explain"]) == 0
     out = json.loads(capsys.readouterr().out)
     folders = out["folders"]

@@ -15,7 +15,7 @@ from common.data import data_root
 from common.messages import DEFAULT_ROBOT_ID, FusedObjects, Header, PointCloud
 from common.node import local_config
 from services.launcher.probe import PipelineProbe, cpu_seconds, peak_rss_mib
-from tests.helpers import wait_for
+from tests.helpers import require, wait_for
 
 R = DEFAULT_ROBOT_ID
 
@@ -60,9 +60,7 @@ def test_live_scores_name_the_frame_by_its_point_count() -> None:
     from common.datasets.kitti import iter_object_frames
     from evaluation.fusion import Criteria, live_scores, overall
 
-    root = data_root() / "kitti" / "object"
-    if not root.is_dir():
-        pytest.skip("KITTI object data not present")
+    root = require(data_root() / "kitti" / "object")
     frame = next(f for f in iter_object_frames(root) if f.label_path is not None)
     n = len(frame.points())
     empty = FusedObjects(header=Header(stamp=1.0))

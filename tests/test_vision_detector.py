@@ -24,7 +24,7 @@ from services.vision.detector import (
     role_for,
     tile_windows,
 )
-from tests.helpers import CI, installed_model
+from tests.helpers import installed_model, require
 
 NAMES = {0: "person", 1: "car", 2: "door"}
 
@@ -167,11 +167,7 @@ def test_tiles_cover_wide_frames() -> None:
 
 
 def real_image(*parts: str) -> np.ndarray:
-    path = data_root().joinpath(*parts)
-    if not path.exists():
-        if CI:
-            pytest.fail(f"{path} is missing")
-        pytest.skip(f"{path} is missing (set SARBOT_DATA)")
+    path = require(data_root().joinpath(*parts))
     img = cv2.imread(str(path))
     assert img is not None
     return img

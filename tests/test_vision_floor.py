@@ -18,7 +18,7 @@ from services.vision.floor import (
     free_ahead,
     lidar_floor_mask,
 )
-from tests.helpers import CI
+from tests.helpers import require
 
 W, H = 640, 480
 FLOOR = (70, 100, 140)  # BGR, a brown floor
@@ -123,11 +123,7 @@ def test_lidar_floor_replaces_a_dark_camera() -> None:
     """KITTI 000000: velodyne ground points through the real calibration give the road."""
     from common.datasets.kitti import iter_object_frames, plane_in_velo
 
-    root = data_root() / "kitti" / "object"
-    if not root.is_dir():
-        if CI:
-            pytest.fail(f"{root} is missing")
-        pytest.skip(f"{root} is missing (set SARBOT_DATA)")
+    root = require(data_root() / "kitti" / "object")
     frame = next(iter_object_frames(root))
     calib = frame.calibration()
     road = frame.plane()
@@ -147,11 +143,7 @@ def test_kitti_car_height_from_the_road_plane() -> None:
     """Label boxes + the AVOD road plane: the pixel height of cars gives ≈ their real height."""
     from common.datasets.kitti import iter_object_frames
 
-    root = data_root() / "kitti" / "object"
-    if not root.is_dir():
-        if CI:
-            pytest.fail(f"{root} is missing")
-        pytest.skip(f"{root} is missing (set SARBOT_DATA)")
+    root = require(data_root() / "kitti" / "object")
     checked = 0
     for frame in iter_object_frames(root):
         plane_cam = frame.plane()

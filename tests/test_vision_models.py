@@ -14,15 +14,11 @@ from common.data import data_root
 from services.vision import models
 from services.vision.darknet import DarknetError, convert, parse_cfg
 from services.vision.detector import decode_darknet
-from tests.helpers import CI, installed_model
+from tests.helpers import installed_model, require
 
 
 def people_images() -> list[Path]:
-    folder = data_root() / "images" / "people"
-    if not folder.is_dir():
-        if CI:
-            pytest.fail(f"{folder} is missing")
-        pytest.skip(f"{folder} is missing (set SARBOT_DATA)")
+    folder = require(data_root() / "images" / "people")
     return sorted(folder.iterdir())
 
 

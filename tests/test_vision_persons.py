@@ -19,7 +19,7 @@ from services.vision import models, yolov8
 from services.vision.detector import DetectorConfig
 from services.vision.params import VisionParams
 from services.vision.persons import Detectors, PersonModel, build
-from tests.helpers import CI
+from tests.helpers import CI, require
 
 
 def yolov8_graph(side: int, head: list[Any], mean: str, extra: list[Any] | None = None) -> bytes:
@@ -126,11 +126,7 @@ def installed() -> None:
 @pytest.mark.parametrize("name, at_least", [("zidane.jpg", 1), ("bus.jpg", 3), ("astronaut.png", 1)])
 def test_the_installed_person_model_finds_the_people_of_real_photos(name: str, at_least: int) -> None:
     installed()
-    path = data_root() / "images" / "people" / name
-    if not path.is_file():
-        if CI:
-            pytest.fail(f"{path} is missing")
-        pytest.skip(f"{path} is missing")
+    path = require(data_root() / "images" / "people" / name)
     image = cv2.imread(str(path))
     dets = build(VisionParams(threads=1, person_model=True)).detect(image)
     people = [d for d in dets if d.label == "person"]

@@ -100,7 +100,6 @@ def live_vs_offline(root: Path, capture: Capture, config: Path | None) -> dict[s
     """camera+lidar accuracy live and offline (``sarbot eval fusion``) on the same folder, and
     the persons' recall and precision both ways (live, the close looks exist only where the
     frame budget left time for crops)."""
-    from common.datasets.kitti import iter_object_frames
     from evaluation.fusion import Criteria, evaluate, frame_inputs, live_scores, overall
     from services.fusion.service import FusionSettings
     from services.vision.service import VisionSettings
@@ -129,8 +128,7 @@ def live_vs_offline(root: Path, capture: Capture, config: Path | None) -> dict[s
             "live_accuracy_per_message":
                 round(per_message.hits / per_message.n, 4) if per_message.n else None,
             "offline_objects": off.n, "live_objects": per_message.n, "live_messages_scored": len(published),
-            "frames": {"offline": sum(1 for f in iter_object_frames(root) if f.label_path is not None),
-                       "live": live.frames_scored},
+            "frames": {"offline": live.frames_labelled, "live": live.frames_scored},
             "difference": None if off_acc is None or live_acc is None else round(live_acc - off_acc, 4),
             "persons": persons}
 

@@ -252,6 +252,7 @@ class LiveScores:
     messages: dict[str, ClassScore]  # every message scored: a frame weighs as often as it was fused
     frames: dict[str, dict[str, float | None]]  # each frame's messages averaged: every frame weighs once
     frames_scored: int  # distinct frames among the messages
+    frames_labelled: int  # labelled frames of the folder
 
 
 def frame_mean(per_frame: Sequence[tuple[dict[str, ClassScore], int]]) -> dict[str, dict[str, float | None]]:
@@ -295,7 +296,7 @@ def live_scores(root: Path, published: Iterable[tuple[int, FusedObjects, Sequenc
             one, m = per_frame.get(n_points, (new_scores(), 0))
             score_frame(frames[n_points], preds, one, crit)
             per_frame[n_points] = (one, m + 1)
-    return LiveScores(messages, frame_mean(list(per_frame.values())), len(per_frame))
+    return LiveScores(messages, frame_mean(list(per_frame.values())), len(per_frame), len(frames))
 
 
 def report(scores: dict[str, dict[str, ClassScore]], explain: bool = False) -> dict[str, Any]:

@@ -215,8 +215,10 @@ class Fusion:
         the best of the looks whose box overlaps its projected box by ``look_min_iou``); NaN
         where the camera did not look (no crop held it, or no usable frame)."""
         out = np.full(len(proj.boxes), np.nan)
-        scale = None if det is None or not det.looks else self._image_scale(det, calib)
-        if det is None or scale is None or not proj.visible.any():
+        if det is None or not det.looks or not proj.visible.any():
+            return out
+        scale = self._image_scale(det, calib)
+        if scale is None:
             return out
         boxes = np.array([k.box for k in det.looks], dtype=np.float64) * scale
         ious = iou_matrix(boxes, proj.boxes)

@@ -392,8 +392,8 @@ class Detector:
     def scan_windows(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]],
                      floor: float | None = None) -> tuple[list[Detection], list[Detection]]:
         """:meth:`detect_windows`, and the same detections down to a score of ``floor`` (none
-        without it), window edges' cuts kept: how close the model came to a box where it
-        found none is evidence too. One inference for both."""
+        without it; boxes a window edge cuts are dropped from both): how close the model
+        came to a box where it found none is evidence too. One inference for both."""
         if not windows:
             return [], []
         h, w = image_bgr.shape[:2]
@@ -453,13 +453,12 @@ class Detector:
         return self._merge(per_window, windows[: len(per_window)], w, h)
 
     def _merge(self, per_window: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
-               windows: Sequence[tuple[int, int, int, int]], w: int, h: int, cut: bool = True
-               ) -> list[Detection]:
+               windows: Sequence[tuple[int, int, int, int]], w: int, h: int) -> list[Detection]:
         """Each window's selected (boxes, scores, ids) in full-image pixels, without the boxes
-        a window edge inside the image cuts (with ``cut``), then NMS over all."""
+        a window edge inside the image cuts, then NMS over all."""
         all_boxes, all_scores, all_ids = [], [], []
         for (boxes, best, ids), (x, y, ww, hh) in zip(per_window, windows, strict=True):
-            if cut and (ww, hh) != (w, h):
+            if (ww, hh) != (w, h):
                 ok = _inside_tile(boxes, ww, hh, x > 0, y > 0, x + ww < w, y + hh < h)
                 boxes, best, ids = boxes[ok], best[ok], ids[ok]
             boxes[:, [0, 2]] += x

@@ -302,6 +302,18 @@ def test_a_look_scores_each_held_cluster_by_the_best_weak_person_centred_on_it()
     assert looks(plan, [(100, 100, 40, 40)], weak, (W, H)) == []  # a window holding part of one
 
 
+def test_a_person_box_speaks_only_for_the_cluster_it_fits_best() -> None:
+    near = [100.0, 80.0, 160.0, 240.0]  # a person at 4 m
+    far = [125.0, 120.0, 145.0, 180.0]  # a locker 3 m behind her, its box inside hers
+    plan = CropPlan([], np.array([near, far]), np.array([near, far]))
+    windows = [(60, 40, 240, 240)]
+    seen = looks(plan, windows, [person((102, 82, 158, 238), 0.7)], (W, H))
+    assert [k.score for k in seen] == [0.7, 0.0]
+    # her box gone, a box that fits the locker is the locker's
+    seen = looks(plan, windows, [person((124, 118, 146, 182), 0.4)], (W, H))
+    assert [k.score for k in seen] == [0.0, 0.4]
+
+
 class SlowCrops(FakeCrops):
     """Detectors with no whole-frame box and crops that cost 150 ms each (far more than a
     frame's decoding on a loaded machine: the budget's arithmetic, not the machine, decides)."""

@@ -217,6 +217,13 @@ class FusionParams(BaseModel):
         description="confirmed only if at least this share of a track's sightings saw a person")
     confirm_camera_hits: int = Field(
         default=2, ge=1, description="confirmed by this many scans with a person box a cluster agrees with")
+    confirm_camera_many: int = Field(
+        default=10, ge=1,
+        description="this many person boxes a cluster agrees with, from confirm_viewpoints places, confirm "
+                    "at confirm_camera_share")
+    confirm_camera_share: float = Field(
+        default=0.4, gt=0, le=1,
+        description="the person share that confirm_camera_many agreements need (below confirm_person_share)")
     confirm_scans: int = Field(
         default=6, ge=1,
         description="or by this many person-shaped sightings from confirm_viewpoints places")

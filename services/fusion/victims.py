@@ -154,19 +154,33 @@ class VictimTrack:
 
         A candidate needs ``min_hits`` person sightings that make up no less than
         ``withdraw_person_share`` of all. Confirmed needs ``confirm_person_share`` of them and
-        either ``confirm_camera_hits`` person boxes a cluster agrees with, or
+        either ``confirm_camera_hits`` person boxes a cluster agrees with, one sighting
+        within ``close_range`` (farther, the detector boxes a person on a wall's or a
+        collapse's few returns now and then: measured, three false victims 11–12 m away
+        confirmed by two boxes each, whose share fell to 0.11–0.15 later), or
         ``confirm_scans`` person sightings from ``confirm_viewpoints`` places, one of them
         within ``close_range`` (``lying_close_range`` for a lying shape: far scans are sparse,
-        a cabinet looks a person there and one or two rings on a pile look a body). Withdrawn: the
+        a cabinet looks a person there and one or two rings on a pile look a body). Or,
+        whatever the recent views, ``confirm_camera_many`` person boxes a cluster agreed with,
+        from ``confirm_viewpoints`` places, at ``confirm_camera_share``: a body close by
+        falls apart into obstacle-sized pieces and one beside a coat rack merges with it,
+        scans that count against the share (measured on the synthetic site: a lying person
+        with 23 such boxes at share 0.61, a standing one with 73 at 0.54, withdrawn; the
+        structure the detector boxes again and again stays below 0.2). Withdrawn: the
         last ``withdraw_window`` sightings saw a person less than ``withdraw_person_share``
         of the time; a withdrawn one returns only confirmed, and a confirmed one stays (a
         body seen from beside it, half out of view, no longer looks like one).
         """
         if self.reported == "confirmed":
             return "confirmed"
+        if (self.camera_agreements >= params.confirm_camera_many
+                and len(self.viewpoints) >= params.confirm_viewpoints
+                and self.share() >= params.confirm_camera_share):
+            return "confirmed"
         contradicted = (len(self.recent) >= params.withdraw_window
                         and self.recent_share(params.withdraw_window) < params.withdraw_person_share)
-        camera_sure = self.camera_agreements >= params.confirm_camera_hits
+        near_any = self.nearest_m is not None and self.nearest_m <= params.close_range
+        camera_sure = self.camera_agreements >= params.confirm_camera_hits and near_any
         if contradicted:
             return "withdrawn" if self.reported is not None else None
         if self.person < params.min_hits or self.share() < params.withdraw_person_share:

@@ -209,8 +209,9 @@ def looks(plan: CropPlan, windows: Sequence[tuple[int, int, int, int]], weak: Se
     size each side and cut to the image (``image_size``: width, height), that lies
     ``cover`` or more inside a window (x, y, side, side): the
     best score of the crops' weak persons (:meth:`Detector.scan_windows` below the
-    threshold) whose centre lies inside it, 0 where none does, published with the plain
-    box. The widening is for a cluster that holds only a sliver of a person (the side a
+    threshold) whose centre lies inside it and that fits it best of all the clusters
+    holding that centre (IoU with the widened box), 0 where none does, published with the
+    plain box. The widening is for a cluster that holds only a sliver of a person (the side a
     neighbour leaves in view: on KITTI, a 9×50 px cluster of a person boxed 54 px wide);
     the whole box inside the window, for a person the window's edge would cut (a cut box
     is dropped)."""
@@ -226,11 +227,17 @@ def looks(plan: CropPlan, windows: Sequence[tuple[int, int, int, int]], weak: Se
     boxes = np.array([d.box for d in weak], dtype=np.float64).reshape(-1, 4)
     scores = np.array([d.score for d in weak], dtype=np.float64)
     centres = (boxes[:, :2] + boxes[:, 2:]) / 2.0
+    inside = ((centres[None] >= lo[:, None]) & (centres[None] <= hi[:, None])).all(axis=2)  # K×D
+    # one person box is one person's: it speaks for the cluster it fits best, not for the
+    # farther one behind it (measured: a locker 3 m behind a standing person, and a coat
+    # rack beside her, took her score and became confirmed victims in daylight)
+    fit = np.where(inside, iou_matrix(np.hstack([centre - size / 2.0, centre + size / 2.0]), boxes), -1.0)
+    owner = fit.argmax(axis=0) if len(boxes) else np.zeros(0, dtype=np.int64)
     out = []
     for k in np.flatnonzero(held):
-        inside = ((centres >= lo[k]) & (centres <= hi[k])).all(axis=1)
+        mine = inside[k] & (owner == k)
         box = (float(guides[k, 0]), float(guides[k, 1]), float(guides[k, 2]), float(guides[k, 3]))
-        out.append(Look(box=box, score=float(scores[inside].max(initial=0.0))))
+        out.append(Look(box=box, score=float(scores[mine].max(initial=0.0))))
     return out
 
 

@@ -109,11 +109,11 @@ def test_a_candidate_contradicted_by_recent_views_is_withdrawn_but_a_confirmed_o
 def test_many_person_boxes_from_two_places_confirm_a_body_that_falls_apart_near() -> None:
     """A body close by falls apart into obstacle-sized pieces in every other scan: the share
     stays below ``confirm_person_share``, the detector's boxes on its cluster confirm it."""
-    def scans(agree: int) -> list[list[Sighting]]:
+    def scans(agree: int, distance: float = 5.0) -> list[list[Sighting]]:
         out = []
         for k in range(2 * P.confirm_camera_many + 4):
             box = k % 2 == 0 and k // 2 < agree
-            out.append([seen(8.0, 0.0, robot_x=0.1 * k, camera=box)] if k % 2 == 0
+            out.append([seen(8.0, 0.0, robot_x=0.1 * k, camera=box, distance=distance)] if k % 2 == 0
                        else [seen(8.1, 0.2, person=False, shape="obstacle", robot_x=0.1 * k)])
         return out
 
@@ -123,8 +123,9 @@ def test_many_person_boxes_from_two_places_confirm_a_body_that_falls_apart_near(
     assert e.camera_agreements == P.confirm_camera_many and e.viewpoints >= P.confirm_viewpoints
     assert P.confirm_camera_share <= m.places[0].share() < P.confirm_person_share
     assert got[-1] == "confirmed"
-    # one box fewer, or the same boxes all seen from one place: no more than a candidate
+    # one box fewer, all from beyond close_range, or all from one place: a candidate
     assert states(VictimMap(P), scans(P.confirm_camera_many - 1))[-1] == "candidate"
+    assert states(VictimMap(P), scans(P.confirm_camera_many, P.close_range + 1.0))[-1] == "candidate"
     one = P.model_copy(update={"viewpoint_spacing": 100.0})
     m = VictimMap(one)
     for scan in scans(P.confirm_camera_many):

@@ -162,24 +162,26 @@ class VictimTrack:
         within ``close_range`` (``lying_close_range`` for a lying shape: far scans are sparse,
         a cabinet looks a person there and one or two rings on a pile look a body). Or,
         whatever the recent views, ``confirm_camera_many`` person boxes a cluster agreed with,
-        from ``confirm_viewpoints`` places, at ``confirm_camera_share``: a body close by
+        from ``confirm_viewpoints`` places, one within ``close_range``, at
+        ``confirm_camera_share``: a body close by
         falls apart into obstacle-sized pieces and one beside a coat rack merges with it,
         scans that count against the share (measured on the synthetic site: a lying person
         with 23 such boxes at share 0.61, a standing one with 73 at 0.54, withdrawn; the
-        structure the detector boxes again and again stays below 0.2). Withdrawn: the
-        last ``withdraw_window`` sightings saw a person less than ``withdraw_person_share``
-        of the time; a withdrawn one returns only confirmed, and a confirmed one stays (a
-        body seen from beside it, half out of view, no longer looks like one).
+        basement's end wall, boxed 12 times from 13 m, was at 0.48 then and 0.15 later).
+        Withdrawn: the last ``withdraw_window`` sightings saw a person less than
+        ``withdraw_person_share`` of the time; a withdrawn one returns only confirmed, and a
+        confirmed one stays (a body seen from beside it, half out of view, no longer looks
+        like one).
         """
         if self.reported == "confirmed":
             return "confirmed"
-        if (self.camera_agreements >= params.confirm_camera_many
+        near_any = self.nearest_m is not None and self.nearest_m <= params.close_range
+        if (self.camera_agreements >= params.confirm_camera_many and near_any
                 and len(self.viewpoints) >= params.confirm_viewpoints
                 and self.share() >= params.confirm_camera_share):
             return "confirmed"
         contradicted = (len(self.recent) >= params.withdraw_window
                         and self.recent_share(params.withdraw_window) < params.withdraw_person_share)
-        near_any = self.nearest_m is not None and self.nearest_m <= params.close_range
         camera_sure = self.camera_agreements >= params.confirm_camera_hits and near_any
         if contradicted:
             return "withdrawn" if self.reported is not None else None

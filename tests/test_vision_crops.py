@@ -265,7 +265,7 @@ def test_a_crops_person_counts_only_where_a_guiding_cluster_stands() -> None:
     assert agrees([on], np.zeros((0, 4))) == []
     calib = calibration()
     clusters = [cluster(20.0, 0.0), cluster(20.5, 0.1, cid=1)]  # the second inside the first's crop
-    windows, boxes, _ = crop_plan(clusters, calib, "base")
+    windows, boxes, *_ = crop_plan(clusters, calib, "base")
     assert len(windows) == 1 and len(boxes) == 2  # both confirm what the one crop finds
 
 
@@ -302,16 +302,19 @@ def test_a_look_scores_each_held_cluster_by_the_best_weak_person_centred_on_it()
     assert looks(plan, [(100, 100, 40, 40)], weak, (W, H)) == []  # a window holding part of one
 
 
-def test_a_person_box_speaks_only_for_the_cluster_it_fits_best() -> None:
+def test_a_person_box_speaks_for_the_nearer_cluster_it_fits_best() -> None:
     near = [100.0, 80.0, 160.0, 240.0]  # a person at 4 m
     far = [125.0, 120.0, 145.0, 180.0]  # a locker 3 m behind her, its box inside hers
-    plan = CropPlan([], np.array([near, far]), np.array([near, far]))
+    plan = CropPlan([], np.array([near, far]), np.array([near, far]), np.array([4.0, 7.0]))
     windows = [(60, 40, 240, 240)]
     seen = looks(plan, windows, [person((102, 82, 158, 238), 0.7)], (W, H))
     assert [k.score for k in seen] == [0.7, 0.0]
     # her box gone, a box that fits the locker is the locker's
     seen = looks(plan, windows, [person((124, 118, 146, 182), 0.4)], (W, H))
     assert [k.score for k in seen] == [0.0, 0.4]
+    # two pieces of one person at one range both keep her box
+    same = plan._replace(ranges=np.array([4.0, 4.2]))
+    assert [k.score for k in looks(same, windows, [person((102, 82, 158, 238), 0.7)], (W, H))] == [0.7, 0.7]
 
 
 class SlowCrops(FakeCrops):

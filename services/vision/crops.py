@@ -144,6 +144,7 @@ class CropPlan(NamedTuple):
     windows: list[tuple[int, int, int, int]]  # x, y, side, side
     guides: np.ndarray  # K×4 image boxes of the person-sized clusters in view
     standing: np.ndarray  # K×4: the same where a whole person standing there would be
+    ranges: np.ndarray | None = None  # K: each cluster's range, m (None: unknown)
 
 
 def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
@@ -182,7 +183,8 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
             break
     # every person-sized cluster in view confirms a person found on it, whichever crop saw it
     guide = person_sized(clusters, size_margin, min_points) & visible
-    return CropPlan(out, boxes[guide].reshape(-1, 4), standing[guide].reshape(-1, 4))
+    ranges = np.array([c.range for c in clusters], dtype=np.float64)
+    return CropPlan(out, boxes[guide].reshape(-1, 4), standing[guide].reshape(-1, 4), ranges[guide])
 
 
 def agrees(found: Sequence[Detection], guides: np.ndarray, grow: float = 0.0) -> list[Detection]:
@@ -203,18 +205,19 @@ def agrees(found: Sequence[Detection], guides: np.ndarray, grow: float = 0.0) ->
 
 
 def looks(plan: CropPlan, windows: Sequence[tuple[int, int, int, int]], weak: Sequence[Detection],
-          image_size: tuple[int, int], grow: float = 0.25, cover: float = 0.99) -> list[Look]:
+          image_size: tuple[int, int], grow: float = 0.25, cover: float = 0.99,
+          depth_gap: float = 0.5) -> list[Look]:
     """What the crops say of each person-sized cluster they held. For every standing box of
     ``plan``, at least ``PERSON_ASPECT`` of its height wide and grown by ``grow`` of its
     size each side and cut to the image (``image_size``: width, height), that lies
-    ``cover`` or more inside a window (x, y, side, side): the
-    best score of the crops' weak persons (:meth:`Detector.scan_windows` below the
-    threshold) whose centre lies inside it and that fits it best of all the clusters
-    holding that centre (IoU with the widened box), 0 where none does, published with the
-    plain box. The widening is for a cluster that holds only a sliver of a person (the side a
-    neighbour leaves in view: on KITTI, a 9×50 px cluster of a person boxed 54 px wide);
-    the whole box inside the window, for a person the window's edge would cut (a cut box
-    is dropped)."""
+    ``cover`` or more inside a window (x, y, side, side): the best score of the crops' weak
+    persons (:meth:`Detector.scan_windows` below the threshold) whose centre lies inside
+    it, 0 where none does, published with the plain box. A box is the cluster's it fits
+    best (IoU with the widened box) and of the others within ``depth_gap`` of its range,
+    not of one nearer or farther. The widening is for a cluster that holds only a sliver
+    of a person (the side a neighbour leaves in view: on KITTI, a 9×50 px cluster of a
+    person boxed 54 px wide); the whole box inside the window, for a person the window's
+    edge would cut (a cut box is dropped)."""
     guides, standing = plan.guides, plan.standing
     if not len(guides) or not windows:
         return []
@@ -228,14 +231,16 @@ def looks(plan: CropPlan, windows: Sequence[tuple[int, int, int, int]], weak: Se
     scores = np.array([d.score for d in weak], dtype=np.float64)
     centres = (boxes[:, :2] + boxes[:, 2:]) / 2.0
     inside = ((centres[None] >= lo[:, None]) & (centres[None] <= hi[:, None])).all(axis=2)  # K×D
-    # one person box is one person's: it speaks for the cluster it fits best, not for the
-    # farther one behind it (measured: a locker 3 m behind a standing person, and a coat
-    # rack beside her, took her score and became confirmed victims in daylight)
+    # one person box is one person's: it speaks for the cluster it fits best, not for one
+    # behind it (measured: a locker 3 m behind a standing person, and a coat rack
+    # 0.8 m behind and beside her, took her score and became confirmed victims in daylight);
+    # two pieces of one person, at one range, both keep it
     fit = np.where(inside, iou_matrix(np.hstack([centre - size / 2.0, centre + size / 2.0]), boxes), -1.0)
+    ranges = np.zeros(len(guides)) if plan.ranges is None else plan.ranges
     owner = fit.argmax(axis=0) if len(boxes) else np.zeros(0, dtype=np.int64)
     out = []
     for k in np.flatnonzero(held):
-        mine = inside[k] & (owner == k)
+        mine = inside[k] & (np.abs(ranges[owner] - ranges[k]) < depth_gap)
         box = (float(guides[k, 0]), float(guides[k, 1]), float(guides[k, 2]), float(guides[k, 3]))
         out.append(Look(box=box, score=float(scores[mine].max(initial=0.0))))
     return out

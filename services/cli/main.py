@@ -24,7 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("services.record.cli:info", "summarize a recording"),
     "sim": ("services.sim.cli:main", "render the synthetic disaster site"),
     "models": ("services.vision.models:main", "install / verify the detector model"),
-    "eval": ("services.cli.main:evaluate", "accuracy: sarbot eval lidar|vision|fusion|scenarios|floor"),
+    "eval": ("services.cli.main:evaluate",
+             "accuracy: sarbot eval lidar|vision|fusion|scenarios|victims|floor"),
     "query": ("services.center.cli:main", "query the control center (table or --json)"),
     "dashboard": ("services.dashboard.service:main", "the commander's web page and /metrics"),
     "outbox": ("services.uplink.cli:main", "pending and delivered reports of the uplink"),
@@ -39,6 +40,7 @@ EVALS: dict[str, str] = {
     "vision": "evaluation.vision:main",
     "fusion": "evaluation.fusion:main",
     "scenarios": "evaluation.scenarios:main",
+    "victims": "evaluation.victims:main",
     "floor": "evaluation.floor:main",
 }
 

@@ -314,9 +314,9 @@ class Fusion:
                 continue
             alone = self._lidar_only(where, shape, float(seen[i]), float(looked[i]))
             if j < 0 or (alone.possible_victim and shape.label != "person_lying"):
-                # a floor obstacle at a standing shape's foot says nothing of a person: the
-                # person detector's silence there still counts (measured: a coat rack the
-                # floor analysis boxed became a confirmed victim in daylight)
+                # no box at all; or a floor obstacle at a standing shape's foot, which says
+                # nothing of a person: the person detector's silence there still counts
+                # (measured: a coat rack the floor analysis boxed became a confirmed victim)
                 obs.append(alone)
             elif alone.possible_victim:
                 # a floor obstacle says "something lies on the floor here", as a lying person

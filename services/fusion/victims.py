@@ -163,11 +163,11 @@ class VictimTrack:
         a cabinet looks a person there and one or two rings on a pile look a body). Or,
         whatever the recent views, ``confirm_camera_many`` person boxes a cluster agreed with,
         from ``confirm_viewpoints`` places, one within ``close_range``, at
-        ``confirm_camera_share``: a body close by
-        falls apart into obstacle-sized pieces and one beside a coat rack merges with it,
-        scans that count against the share (measured on the synthetic site: a lying person
-        with 23 such boxes at share 0.61, a standing one with 73 at 0.54, withdrawn; the
-        basement's end wall, boxed 12 times from 13 m, was at 0.48 then and 0.15 later).
+        ``confirm_camera_share``: a body close by falls apart into obstacle-sized pieces
+        and one beside a coat rack merges with it, scans that count against the share
+        (measured on the synthetic site: a lying person with 23 such boxes at share 0.61, a
+        standing one with 73 at 0.54, withdrawn; the basement's end wall, boxed 12 times
+        from 13 m, was at 0.48 then and 0.15 later).
         Withdrawn: the last ``withdraw_window`` sightings saw a person less than
         ``withdraw_person_share`` of the time; a withdrawn one returns only confirmed, and a
         confirmed one stays (a body seen from beside it, half out of view, no longer looks

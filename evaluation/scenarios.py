@@ -41,7 +41,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -287,13 +287,28 @@ class ScenarioRun:
                 "doors": self.doors.as_dict()}
 
 
+def perceive(sim: Any, vision: Any, indices: Sequence[int]) -> Iterator[tuple[Any, Clusters, Any]]:
+    """The robot's perception on the rendered frames ``indices`` of a
+    :class:`services.sim.render.Simulator`, in order: each frame, its LiDAR clusters and
+    what ``vision`` (a :class:`services.vision.pipeline.Vision` with the calibration set)
+    made of its image, guided by those clusters."""
+    from services.lidar.params import LidarParams
+    from services.lidar.pipeline import process, to_messages
+
+    lidar_params = LidarParams()
+    for i in indices:
+        frame = sim.frame(i)
+        clusters, _ = to_messages(process(frame.points.points, lidar_params), frame.points.header,
+                                  lidar_params)
+        vision.clusters.add(clusters)  # what guides the crops
+        yield frame, clusters, vision.process(frame.image, i)
+
+
 def run(name: str, stride: int, max_frames: int | None, params: FusionParams, criteria: Criteria,
         detector: Any, indices: Sequence[int] | None = None,
         vision_params: VisionParams | None = None) -> dict[str, Any]:
     """Render scenario ``name`` and score every ``stride``-th frame (at most ``max_frames``),
     or the frames ``indices``; the vision stage with ``vision_params`` (default: its defaults)."""
-    from services.lidar.params import LidarParams
-    from services.lidar.pipeline import process, to_messages
     from services.sim.render import Simulator
     from services.sim.scene import scenario
     from services.vision.pipeline import Vision
@@ -303,18 +318,12 @@ def run(name: str, stride: int, max_frames: int | None, params: FusionParams, cr
     calib = sim.calibration()
     vision = Vision(vision_params or VisionParams(), detector)
     vision.calibration = calib
-    lidar_params = LidarParams()
     jambs = {d.id: d.jambs for d in sim.ground_truth().doors}
     runner = ScenarioRun(calib, scene.sensors.lidar3d.height, params, criteria, jambs,
                          scene.site.wall_thickness)
     chosen = list(indices) if indices is not None else list(range(0, sim.n_frames, stride))[:max_frames]
-    for i in chosen:
-        frame = sim.frame(i)
-        scan = process(frame.points.points, lidar_params)
-        clusters, _ = to_messages(scan, frame.points.header, lidar_params)
-        vision.clusters.add(clusters)  # what guides the crops (the floor keeps its image-only plane here)
-        out = vision.process(frame.image, i)
-        runner.step(frame, clusters, out.detections, out.floor)
+    for frame, clusters, out in perceive(sim, vision, chosen):
+        runner.step(frame, clusters, out.detections, out.floor)  # the floor keeps its image-only plane
     return {"variant": scene.variant, "scene": scene.name, **runner.result()}
 
 

@@ -21,11 +21,10 @@ from typing import Any
 
 from common.messages import DEFAULT_ROBOT_ID
 from common.progress import track
+from evaluation.scenarios import perceive
 from services.fusion.core import Fusion
 from services.fusion.params import FusionParams
 from services.launcher.demo import check_people, false_victims, precision
-from services.lidar.params import LidarParams
-from services.lidar.pipeline import process, to_messages
 from services.sim.render import Simulator
 from services.sim.scene import SCENES_DIR, load_scene
 from services.vision.params import VisionParams
@@ -45,14 +44,8 @@ def run(scene_name: str | Path, variant: str, params: FusionParams, vision_param
     vision = Vision(vision_params, detector)
     vision.calibration = calib
     fusion = Fusion(DEFAULT_ROBOT_ID, params, calib, run_id="eval")
-    lidar_params = LidarParams()
-    for i in range(sim.n_frames):
-        frame = sim.frame(i)
+    for frame, clusters, out in perceive(sim, vision, range(sim.n_frames)):
         fusion.add_odometry(frame.odom)
-        clusters, _ = to_messages(process(frame.points.points, lidar_params), frame.points.header,
-                                  lidar_params)
-        vision.clusters.add(clusters)
-        out = vision.process(frame.image, i)
         if out.floor is not None:
             fusion.add_floor(out.floor)
         fusion.add_image(frame.image)

@@ -290,7 +290,7 @@ def test_a_look_scores_each_held_cluster_by_the_best_weak_person_centred_on_it()
     guides = np.array([[100.0, 100.0, 140.0, 200.0],  # 40×100 px
                        [300.0, 100.0, 304.0, 200.0],  # a 4 px sliver of a person
                        [500.0, 100.0, 540.0, 200.0]])  # no window holds it
-    plan = CropPlan([], guides, guides.copy())
+    plan = CropPlan([], guides, guides.copy(), np.array([10.0, 20.0, 30.0]))
     windows = [(50, 50, 200, 200), (250, 50, 200, 200)]
     weak = [person((105, 110, 135, 190), 0.3),  # on the first
             person((150, 100, 190, 200), 0.9),  # in the window, beside the cluster

@@ -144,7 +144,7 @@ class CropPlan(NamedTuple):
     windows: list[tuple[int, int, int, int]]  # x, y, side, side
     guides: np.ndarray  # K×4 image boxes of the person-sized clusters in view
     standing: np.ndarray  # K×4: the same where a whole person standing there would be
-    ranges: np.ndarray | None = None  # K: each cluster's range, m (None: unknown)
+    ranges: np.ndarray  # K: each cluster's range, m
 
 
 def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
@@ -164,7 +164,7 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
     crop was tried: it loses the enlargement that finds the small ones, 6/9 → 3/9 persons
     on kitti/more.)"""
     if not clusters:
-        return CropPlan([], np.zeros((0, 4)), np.zeros((0, 4)))
+        return CropPlan([], np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0))
     boxes, visible = project_clusters(clusters, calib, frame_id)
     standing = boxes if stand is None else project_clusters(clusters, calib, frame_id, stand=stand)[0]
     ok = person_sized(clusters, size_margin, min_points) & visible & (boxes[:, 3] - boxes[:, 1] <= max_box)
@@ -236,7 +236,7 @@ def looks(plan: CropPlan, windows: Sequence[tuple[int, int, int, int]], weak: Se
     # 0.8 m behind and beside her, took her score and became confirmed victims in daylight);
     # two pieces of one person, at one range, both keep it
     fit = np.where(inside, iou_matrix(np.hstack([centre - size / 2.0, centre + size / 2.0]), boxes), -1.0)
-    ranges = np.zeros(len(guides)) if plan.ranges is None else plan.ranges
+    ranges = plan.ranges
     owner = fit.argmax(axis=0) if len(boxes) else np.zeros(0, dtype=np.int64)
     out = []
     for k in np.flatnonzero(held):

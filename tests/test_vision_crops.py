@@ -21,6 +21,7 @@ from services.fusion.shapes import classify_all
 from services.vision import yolov8
 from services.vision.crops import (
     CropPlan,
+    CropTurns,
     agrees,
     crop_plan,
     crop_windows,
@@ -290,7 +291,7 @@ def test_a_look_scores_each_held_cluster_by_the_best_weak_person_centred_on_it()
     guides = np.array([[100.0, 100.0, 140.0, 200.0],  # 40×100 px
                        [300.0, 100.0, 304.0, 200.0],  # a 4 px sliver of a person
                        [500.0, 100.0, 540.0, 200.0]])  # no window holds it
-    plan = CropPlan([], guides, guides.copy(), np.array([10.0, 20.0, 30.0]))
+    plan = CropPlan([], guides, guides.copy(), np.array([10.0, 20.0, 30.0]), np.zeros((0, 3)))
     windows = [(50, 50, 200, 200), (250, 50, 200, 200)]
     weak = [person((105, 110, 135, 190), 0.3),  # on the first
             person((150, 100, 190, 200), 0.9),  # in the window, beside the cluster
@@ -305,7 +306,7 @@ def test_a_look_scores_each_held_cluster_by_the_best_weak_person_centred_on_it()
 def test_a_person_box_speaks_for_the_nearer_cluster_it_fits_best() -> None:
     near = [100.0, 80.0, 160.0, 240.0]  # a person at 4 m
     far = [125.0, 120.0, 145.0, 180.0]  # a locker 3 m behind her, its box inside hers
-    plan = CropPlan([], np.array([near, far]), np.array([near, far]), np.array([4.0, 7.0]))
+    plan = CropPlan([], np.array([near, far]), np.array([near, far]), np.array([4.0, 7.0]), np.zeros((0, 3)))
     windows = [(60, 40, 240, 240)]
     seen = looks(plan, windows, [person((102, 82, 158, 238), 0.7)], (W, H))
     assert [k.score for k in seen] == [0.7, 0.0]
@@ -389,3 +390,21 @@ def test_the_floor_runs_first_and_a_late_detector_cannot_shed_it(monkeypatch: py
     assert calls == ["floor", "detect"]
     assert r.floor is not None and r.floor.header.stamp == 1.0
     assert r.detections.crops == []  # no time was left for a crop
+
+
+def test_crop_turns_give_every_place_its_turn_when_one_crop_fits() -> None:
+    turns = CropTurns()
+    far, near, beside = [10.0, 0.0, 0.5], [4.0, 1.0, 0.2], [4.0, -1.0, 0.9]
+    places = np.array([far, near, beside])
+    picked = [turns.pick(places + 0.05 * k, 0.1 * k, 1) for k in range(6)]  # the robot creeps on
+    assert picked == [[0], [1], [2], [0], [1], [2]]
+    assert turns.pick(places, 0.6, 2) == [0, 1]  # two fit: the two looked at longest ago, in plan order
+
+
+def test_crop_turns_forget_after_keep_s_and_a_new_place_goes_first() -> None:
+    turns = CropTurns(keep_s=1.0)
+    a, b = np.array([[5.0, 0.0, 0.5]]), np.array([[5.0, 0.0, 0.5], [2.0, 2.0, 0.2]])
+    assert turns.pick(a, 0.0, 1) == [0]
+    assert turns.pick(b, 0.1, 1) == [1]  # never looked at
+    assert turns.pick(b, 5.0, 1) == [0]  # both forgotten: plan order
+    assert turns.pick(np.zeros((0, 3)), 5.1, 1) == []

@@ -18,6 +18,7 @@ classes as a person or cyclist is person-sized here.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -145,6 +146,7 @@ class CropPlan(NamedTuple):
     guides: np.ndarray  # K×4 image boxes of the person-sized clusters in view
     standing: np.ndarray  # K×4: the same where a whole person standing there would be
     ranges: np.ndarray  # K: each cluster's range, m
+    places: np.ndarray  # W×3: the centre of each window's cluster (the clusters' frame), m
 
 
 def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
@@ -164,7 +166,7 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
     crop was tried: it loses the enlargement that finds the small ones, 6/9 → 3/9 persons
     on kitti/more.)"""
     if not clusters:
-        return CropPlan([], np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0))
+        return CropPlan([], np.zeros((0, 4)), np.zeros((0, 4)), np.zeros(0), np.zeros((0, 3)))
     boxes, visible = project_clusters(clusters, calib, frame_id)
     standing = boxes if stand is None else project_clusters(clusters, calib, frame_id, stand=stand)[0]
     ok = person_sized(clusters, size_margin, min_points) & visible & (boxes[:, 3] - boxes[:, 1] <= max_box)
@@ -174,17 +176,51 @@ def crop_plan(clusters: Sequence[Cluster], calib: Calibration, frame_id: str, *,
     # the farthest first: the near ones are big enough for the whole-frame pass
     order = sorted(np.flatnonzero(ok), key=lambda i: (-round(float(fit[i]), 2), -clusters[int(i)].range))
     out: list[tuple[int, int, int, int]] = []
+    places: list[tuple[float, float, float]] = []
     for i in order:
         win = square_window(standing[i], margin, min_side, calib.image_width, calib.image_height)
         if any(_inside(win, other) >= 0.8 for other in out):
             continue  # a crop already holds it, at that crop's scale
         out.append(win)
+        places.append(clusters[int(i)].center)
         if len(out) >= max_crops:
             break
     # every person-sized cluster in view confirms a person found on it, whichever crop saw it
     guide = person_sized(clusters, size_margin, min_points) & visible
     ranges = np.array([c.range for c in clusters], dtype=np.float64)
-    return CropPlan(out, boxes[guide].reshape(-1, 4), standing[guide].reshape(-1, 4), ranges[guide])
+    return CropPlan(out, boxes[guide].reshape(-1, 4), standing[guide].reshape(-1, 4), ranges[guide],
+                    np.array(places, dtype=np.float64).reshape(-1, 3))
+
+
+@dataclass
+class CropTurns:
+    """Which crops of a frame run when its budget allows only some: those whose place
+    was looked at longest ago, never-looked ones first, in plan order otherwise. Without
+    turns the plan's first always ran: on the synthetic site one crop fits a frame's
+    budget, so the farthest person-sized cluster took every crop and a lying person
+    nearer never had one (3 agreeing boxes over upright-furniture day instead of 23). A
+    place is the window's cluster centre in the clusters' frame (the robot's ``base``),
+    the same one within ``radius`` m for ``keep_s`` s of sensor time: the robot moves
+    little in that time."""
+
+    radius: float = 0.5
+    keep_s: float = 2.0
+    _places: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    _stamps: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def pick(self, places: np.ndarray, stamp: float, n: int) -> list[int]:
+        """Indices (ascending) of the ``n`` of ``places`` (W×3) to look at, at ``stamp``;
+        they are remembered as looked at then."""
+        fresh = np.abs(stamp - self._stamps) <= self.keep_s  # a replay that restarts forgets
+        self._places, self._stamps = self._places[fresh], self._stamps[fresh]
+        if len(places) == 0 or n <= 0:
+            return []
+        near = np.linalg.norm(places[:, None, :] - self._places[None], axis=2) <= self.radius
+        last = np.where(near, self._stamps[None], -np.inf).max(axis=1, initial=-np.inf)
+        chosen = sorted(sorted(range(len(places)), key=lambda i: (last[i], i))[:n])
+        self._places = np.vstack([self._places, places[chosen]])
+        self._stamps = np.concatenate([self._stamps, np.full(len(chosen), stamp)])
+        return chosen
 
 
 def agrees(found: Sequence[Detection], guides: np.ndarray, grow: float = 0.0) -> list[Detection]:

@@ -29,7 +29,7 @@ from common.messages import (
     Look,
     PointCloud,
 )
-from services.vision.crops import agrees, crop_plan, looks, merge
+from services.vision.crops import CropTurns, agrees, crop_plan, looks, merge
 from services.vision.floor import FloorPlane, FloorResult, assess_floor, lidar_floor_mask
 from services.vision.frames import decode_image
 from services.vision.params import VisionParams
@@ -62,9 +62,10 @@ class Crops(NamedTuple):
 
 def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
                  detections: list[Detection], clusters: Clusters | None, calib: Calibration | None,
-                 limit: int | None = None) -> Crops:
+                 limit: int | None = None, turns: CropTurns | None = None) -> Crops:
     """The frame's detections joined by the person model's on LiDAR-guided crops
-    (:mod:`services.vision.crops`; the best ``limit`` of them at most), the crop windows and
+    (:mod:`services.vision.crops`; ``limit`` of them at most: the plan's first, or those
+    whose ``turns`` it is), the crop windows and
     the looks (:func:`services.vision.crops.looks`); the detections unchanged without
     crops, clusters, a calibration of the frame's size or a crop model."""
     h, w = frame.shape[:2]
@@ -77,7 +78,9 @@ def guided_crops(detector: Detectors, params: VisionParams, frame: np.ndarray,
                      min_points=params.crop_min_points,
                      seen=[d.box for d in detections if d.role == "victim"] if params.crop_skip_seen else (),
                      seen_cover=params.crop_seen_cover, stand=params.crop_stand_height)
-    windows = plan.windows[:limit] if limit is not None else plan.windows
+    n = len(plan.windows) if limit is None else min(limit, len(plan.windows))
+    chosen = turns.pick(plan.places, clusters.header.stamp, n) if turns is not None else range(n)
+    windows = [plan.windows[i] for i in chosen]
     if not windows:
         return Crops(detections, [], [])
     found, weak = detector.detect_crops(frame, windows, params.look_floor)
@@ -153,6 +156,7 @@ class Vision:
         self._lock = threading.Lock()
         self._crop_s: float | None = None  # one crop's share of a batch's time, smoothed
         self._crop_guess = False  # _crop_s was lowered since the last measurement
+        self._turns = CropTurns()
 
     def set_clusters(self, clusters: Clusters) -> None:
         """The lidar service's Clusters: its ground plane (with ``lidar_floor``), and the
@@ -250,7 +254,7 @@ class Vision:
             t1 = time.perf_counter()
             if limit != 0:
                 crops = guided_crops(self.detector, self.params, frame, detections, clusters,
-                                     self.calibration, limit)
+                                     self.calibration, limit, self._turns)
             crop_ms = (time.perf_counter() - t1) * 1e3
             if crops.windows:
                 one = crop_ms / 1e3 / len(crops.windows)

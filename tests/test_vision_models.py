@@ -209,7 +209,7 @@ def test_verify_detects_a_damaged_file(tmp_path: Path) -> None:
     person.mkdir()
     for f in models.person_dir(src).iterdir():
         (person / f.name).write_bytes(f.read_bytes())
-    assert models.verify(copy)["files"] == 5  # 4 COCO files and the person model
+    assert models.verify(copy)["files"] == 6  # 4 COCO files, the person model, its 8-bit crop input
     names = bytearray((copy / "coco.names").read_bytes())
     names[0] ^= 0x20
     (copy / "coco.names").write_bytes(bytes(names))

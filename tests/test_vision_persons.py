@@ -135,9 +135,11 @@ def test_the_installed_person_model_finds_the_people_of_real_photos(name: str, a
     assert all(0 <= d.box[0] < d.box[2] <= w and 0 <= d.box[1] < d.box[3] <= h for d in people)
 
 
-def test_models_list_shows_both_models_with_sha256_and_licence() -> None:
+def test_models_list_shows_every_model_with_sha256_and_licence() -> None:
     installed()
     listed = {m["name"]: m for m in models.listing()}
-    assert set(listed) == {models.ONNX_NAME, models.PERSON_ONNX_NAME}
+    int8 = models.crops_int8_name(models.CROP_SIDE)
+    assert set(listed) == {models.ONNX_NAME, models.PERSON_ONNX_NAME, int8}
     assert listed[models.PERSON_ONNX_NAME]["sha256"] == models.PERSON_ONNX_SHA256
     assert "AGPL-3.0" in listed[models.PERSON_ONNX_NAME]["licence"]
+    assert "AGPL-3.0" in listed[int8]["licence"]

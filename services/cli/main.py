@@ -23,7 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "foxglove": ("services.export.live:main", "serve the key space to Foxglove (WebSocket, 127.0.0.1)"),
     "info": ("services.record.cli:info", "summarize a recording"),
     "sim": ("services.sim.cli:main", "render the synthetic disaster site"),
-    "models": ("services.vision.models:main", "install / verify the detector model"),
+    "models": ("services.cli.models:main", "install / list / verify the detector models"),
     "eval": ("services.cli.main:evaluate",
              "accuracy: sarbot eval lidar|vision|fusion|scenarios|victims|floor"),
     "query": ("services.center.cli:main", "query the control center (table or --json)"),

@@ -389,6 +389,16 @@ class Detector:
         the window: the whole-frame pass sees it)."""
         return self.scan_windows(image_bgr, windows)[0]
 
+    def window_batch(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]]
+                     ) -> tuple[np.ndarray, list[Letterbox]]:
+        """The windows (x, y, w, h) letterboxed to the input, as one N×3×H×W batch."""
+        blobs, boxes_lb = [], []
+        for x, y, ww, hh in windows:
+            net_img, lb = letterbox(image_bgr[y : y + hh, x : x + ww], self.input_hw)
+            blobs.append(to_blob(net_img))
+            boxes_lb.append(lb)
+        return np.concatenate(blobs), boxes_lb
+
     def scan_windows(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]],
                      floor: float | None = None) -> tuple[list[Detection], list[Detection]]:
         """:meth:`detect_windows`, and the same detections down to a score of ``floor`` (none
@@ -397,12 +407,8 @@ class Detector:
         if not windows:
             return [], []
         h, w = image_bgr.shape[:2]
-        blobs, boxes_lb = [], []
-        for x, y, ww, hh in windows:
-            net_img, lb = letterbox(image_bgr[y : y + hh, x : x + ww], self.input_hw)
-            blobs.append(to_blob(net_img))
-            boxes_lb.append(lb)
-        outs = self.session.run(None, {self.input_name: np.concatenate(blobs)})
+        batch, boxes_lb = self.window_batch(image_bgr, windows)
+        outs = self.session.run(None, {self.input_name: batch})
         per_window, weak = [], []
         low = None if floor is None else np.minimum(self.thresholds, floor)
         for k, lb in enumerate(boxes_lb):

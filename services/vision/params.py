@@ -57,6 +57,10 @@ class VisionParams(BaseModel):
                     "person-sized LiDAR clusters (services/vision/crops.py)")
     crop_input: int = Field(default=160, ge=32, multiple_of=32,
                             description="the person model's input side on a crop, px")
+    crop_int8: bool = Field(
+        default=True,
+        description="the crops run the person model in 8 bits where `sarbot models install` built it for "
+                    "crop_input (services/vision/quantize.py: 21 → 12 ms a crop, KITTI's persons unchanged)")
     crop_threshold: float = Field(default=0.5, ge=0, le=1, description="the person model's score on a crop")
     crop_margin: float = Field(default=0.3, ge=0, le=2,
                                description="a crop adds this share of the cluster's image box each side")

@@ -35,9 +35,12 @@ class PersonModel:
     """The person model at the input shape each frame's aspect needs."""
 
     def __init__(self, model: Path, config: DetectorConfig, input_height: int = 640,
-                 max_width: int = 2048) -> None:
+                 max_width: int = 2048, crops_int8: Path | None = None) -> None:
+        """``crops_int8``: the crop input in 8 bits (:mod:`services.vision.quantize`),
+        used by :meth:`crop_detector` at its side."""
         self._bytes = model.read_bytes()
         self._name = model.name
+        self._int8 = crops_int8
         self._config = replace(config, label_map={**PERSON_LABELS, **config.label_map},
                                tile_aspect=None, input_size=None)
         self.input_height = input_height
@@ -69,9 +72,20 @@ class PersonModel:
         key = (-side, int(round(threshold * 1e6)))
         if key not in self._detectors:
             config = replace(self._config, score_threshold=threshold)
-            self._detectors[key] = Detector(yolov8.resize(self._bytes, side, side, batch=True), config,
-                                            name=f"{self._name}@{side}x{side}xN")
+            int8 = self._int8 if self._int8 is not None and _side(self._int8) == side else None
+            model = yolov8.resize(self._bytes, side, side, batch=True) if int8 is None else int8.read_bytes()
+            name = f"{self._name}@{side}x{side}xN" + ("" if int8 is None else "-int8")
+            self._detectors[key] = Detector(model, config, name=name)
         return self._detectors[key]
+
+
+def _side(model: Path) -> int:
+    """The square input side of an ONNX model file (0 if not square and static)."""
+    import onnx
+
+    dims = onnx.load(str(model), load_external_data=False).graph.input[0].type.tensor_type.shape.dim
+    h, w = dims[2].dim_value, dims[3].dim_value
+    return h if h == w else 0
 
 
 class Detectors:
@@ -120,7 +134,7 @@ def build(params: VisionParams, coco: Path | None = None, person: Path | None = 
     (:class:`services.vision.models.ModelError` when one is missing; without the person
     model, ``crops`` are left out unless ``person_model`` asks for it too: see
     ``Detectors.crops``)."""
-    from services.vision.models import ModelError, model_path, person_model_path
+    from services.vision.models import ModelError, crops_int8_in, model_path, person_model_path
 
     detector = Detector(coco or model_path(), coco_config or params.detector_config())
     if not (params.person_model or params.crops):
@@ -130,8 +144,10 @@ def build(params: VisionParams, coco: Path | None = None, person: Path | None = 
             person = person_model_path()
         except ModelError:
             return Detectors(detector)
-    model = PersonModel(person or person_model_path(), params.person_config(),
-                        params.person_input_height, params.person_max_width)
+    person = person or person_model_path()
+    int8 = crops_int8_in(person.parent, params.crop_input) if params.crops and params.crop_int8 else None
+    model = PersonModel(person, params.person_config(), params.person_input_height, params.person_max_width,
+                        int8)
     if params.crops:
         model.crop_detector(params.crop_input, params.crop_threshold)  # built now, not on frame 1
     return Detectors(detector, model if params.person_model else None,

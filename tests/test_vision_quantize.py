@@ -48,7 +48,8 @@ def conv_graph(side: int = 32) -> bytes:
         inits.append(numpy_helper.from_array(rng.normal(0, 0.3, (cout, cin, ks, ks)).astype(np.float32), w))
         nodes.append(helper.make_node("Conv", [x, w], [f"y{k}"], name=name, pads=[ks // 2] * 4))
         x = f"y{k}"
-    shape_in, shape_out = ["batch", 3, side, side], ["batch", 1, side, side]
+    shape_in: list[str | int] = ["batch", 3, side, side]
+    shape_out: list[str | int] = ["batch", 1, side, side]
     graph = helper.make_graph(nodes, "convs",
                               [helper.make_tensor_value_info("images", TensorProto.FLOAT, shape_in)],
                               [helper.make_tensor_value_info(x, TensorProto.FLOAT, shape_out)], inits)
@@ -129,6 +130,7 @@ def test_on_real_photos_the_8_bit_crops_find_the_persons_the_float_ones_find(nam
 
     int8 = installed_int8()
     image = cv2.imread(str(require(data_root() / "images" / "people" / name)))
+    assert image is not None
     h, w = image.shape[:2]
     people = [d for d in build(VisionParams(threads=1, person_model=True, crops=False)).detect(image)
               if d.label == "person"]

@@ -8,8 +8,8 @@ OpenCV's ``blobFromImage`` + ``forward`` + ``NMSBoxes``.
 
 ``defaults``: the vision stage's detectors at the defaults (COCO model with tiles, then the
 person model on LiDAR-guided crops) against the old defaults (the COCO model alone) on
-KITTI's wide frames, and the person model on whole frames against the COCO model alone,
-calls interleaved. Prints one JSON object (medians).
+KITTI's wide frames, the crops in 8 bits against the float crops, and the person model on
+whole frames against the COCO model alone, calls interleaved. Prints one JSON object (medians).
 """
 
 from __future__ import annotations
@@ -131,6 +131,17 @@ def defaults(photos: list[np.ndarray], threads: int, n: int) -> dict[str, object
                              "ratio": round(float(np.median(ours) / np.median(base)), 2),
                              "crops_p50_ms": round(float(np.median(crop_ms)), 1),
                              "crops_per_frame": round(float(np.mean(crops)), 1) if crops else 0.0}
+    float_p = VisionParams(threads=threads, crop_int8=False)
+    flt = build(float_p)
+    def crops_float(f: tuple[np.ndarray, Clusters, Calibration]) -> object:
+        return guided_crops(flt, float_p, f[0], [], f[1], f[2])
+
+    int8_ms, float_ms = timed(crops_only, crops_float, kitti, n)  # type: ignore[arg-type]
+    out["crops_8bit"] = {"int8_p50_ms": round(float(np.median(int8_ms)), 1),
+                         "float_p50_ms": round(float(np.median(float_ms)), 1),
+                         "ratio": round(float(np.median(int8_ms) / np.median(float_ms)), 2),
+                         "int8": new.crops is not None and new.crops.crop_detector(
+                             new_p.crop_input, new_p.crop_threshold).model_name.endswith("-int8")}
     images = [f[0] for f in kitti]
     for name, imgs in (("person_model_whole_kitti", images), ("person_model_whole_photos", photos)):
         w, b = timed(whole.detect, old.detect, imgs, n)

@@ -170,6 +170,27 @@ def test_a_person_shape_the_camera_looked_at_closely_and_saw_no_one_in_is_no_vic
     assert r.objects is not None and r.objects.objects[0].possible_victim
 
 
+def test_a_close_look_that_saw_no_one_holds_for_the_track_a_while() -> None:
+    box = image_box(CAL, PERSON)
+
+    def victim(f: Fusion, stamp: float, score: float | None) -> bool:
+        det = detections(stamp, [])
+        if score is not None:
+            det.looks = [Look(box=box, score=score)]
+        r = f.fuse(scan3d(stamp, [PERSON]), det)
+        assert r.objects is not None
+        return r.objects.objects[0].possible_victim
+
+    f = Fusion("r1", FusionParams(), CAL)
+    assert not victim(f, 1.0, 0.02)  # looked at closely: no one
+    assert not victim(f, 1.1, None) and not victim(f, 1.9, None)  # no crop this frame: the look holds
+    assert f.counters["persons_a_recent_look_contradicts"] == 2
+    assert victim(f, 2.2, None)  # more than look_keep_s later: the LiDAR's word again
+    assert victim(f, 2.3, 0.6) and victim(f, 2.4, None)  # the newest look saw a person
+    once = Fusion("r1", FusionParams(look_keep_s=0.0), CAL)
+    assert not victim(once, 1.0, 0.02) and victim(once, 1.1, None)
+
+
 def test_flat_clusters_are_walls_when_they_line_up_and_never_victims(fusion: Fusion) -> None:
     leaf = cluster(4.0, 1.0, size=(0.9, 0.04, 1.9), cid=0)  # an open door leaf, alone
     # a wall cut into person-sized pieces by a sparse LiDAR: 0.8 m pieces 0.3 m apart

@@ -51,7 +51,7 @@ from services.fusion.params import FusionParams
 from services.fusion.reports import ImageBuffer, Reporter, crop_jpeg
 from services.fusion.shapes import Shape, classify_all, size_ranges
 from services.fusion.sync import OdometryBuffer, Pose
-from services.fusion.tracker import Tracker
+from services.fusion.tracker import Track, Tracker
 from services.fusion.victims import (
     Sighting,
     VictimMap,
@@ -97,6 +97,7 @@ class Observation:
     shape: str = ""  # the cluster's LiDAR shape class ("" without a cluster)
     height: float = 0.0  # the cluster's top above the ground (0 without a cluster), m
     detectability: float = 0.0  # how surely a usable camera would have boxed a person here
+    looked: float = math.nan  # the person model's best score on a crop of its cluster (NaN: none)
 
 
 @dataclass(frozen=True)
@@ -310,7 +311,7 @@ class Fusion:
                            (_vec(obb[i]), c.obb_size, math.remainder(c.obb_yaw + turn, math.tau)), c.height)
             j, iou = by_cluster.get(i, (-1, 0.0))
             if 0 <= j < n_yolo:
-                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape, float(looked[i])))
                 continue
             alone = self._lidar_only(where, shape, float(seen[i]), float(looked[i]))
             if j < 0 or (alone.possible_victim and shape.label != "person_lying"):
@@ -324,7 +325,7 @@ class Fusion:
                 obs.append(replace(alone, sources=["camera", "lidar3d"], image_box=_box2d(objs[j][1]),
                                    detectability=0.0))
             else:
-                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape))
+                obs.append(self._fused(where, objs[j][0], objs[j][1], iou, shape, float(looked[i])))
         obs += found
         matched = {j for j, _ in by_cluster.values()} | set(self._searched)
         # a floor obstacle no cluster corroborates, where a 3D scan covered the floor, is
@@ -418,7 +419,8 @@ class Fusion:
         self.count("outdoor_labels_indoors", sum(o.label in outdoor for o in obs))
         return out
 
-    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float, shape: Shape) -> Observation:
+    def _fused(self, where: _Where, d: Detection, box: np.ndarray, iou: float, shape: Shape,
+               looked: float = math.nan) -> Observation:
         """A cluster a detector box explains: the box's label, unless the cluster is
         vehicle-shaped, the box names no person and scores below the shape's confidence (a
         car cut by the image's edge or seen small is called a bench or a suitcase; the scan
@@ -428,12 +430,12 @@ class Fusion:
                 and d.label not in self.params.outdoor_labels:
             self.count("camera_labels_overruled")
             return replace(self._lidar_only(where, shape, 0.0), sources=["camera", "lidar3d"],
-                           image_box=_box2d(box))
+                           image_box=_box2d(box), looked=looked)
         return Observation(
             label=d.label, role=d.role, sources=["camera", "lidar3d"], confidence=conf,
             position=where.position, distance=where.distance, box=where.box, image_box=_box2d(box),
             victim_confidence=conf if d.role == "victim" else 0.0, report_obstacle=d.role == "obstacle",
-            camera_label=True, shape=shape.label, height=where.height,
+            camera_label=True, shape=shape.label, height=where.height, looked=looked,
         )
 
     def _lidar_only(self, where: _Where, shape: Shape, detectability: float,
@@ -454,7 +456,8 @@ class Fusion:
             return Observation(
                 label="obstacle", role="obstacle", sources=["lidar3d"], confidence=shape.confidence,
                 position=where.position, distance=where.distance, box=where.box, image_box=None,
-                report_obstacle=True, shape=shape.label, detectability=1.0, height=where.height)
+                report_obstacle=True, shape=shape.label, detectability=1.0, height=where.height,
+                looked=looked)
         factor = 1.0 - (1.0 - self.params.unconfirmed_victim_factor) * detectability
         flag, vconf = possible_victim(shape, self.params, factor)
         role: Role = "victim" if flag else ("unknown" if shape.label in ("structure", "unknown")
@@ -465,7 +468,7 @@ class Fusion:
             position=where.position, distance=where.distance, box=where.box, image_box=None,
             possible_victim=flag,
             victim_confidence=vconf, report_obstacle=role == "obstacle",
-            shape=shape.label, detectability=detectability, height=where.height,
+            shape=shape.label, detectability=detectability, height=where.height, looked=looked,
         )
 
     def _camera_only(self, clusters: Clusters, dets: Sequence[Detection], boxes: np.ndarray,
@@ -548,6 +551,7 @@ class Fusion:
         robot_xy = (float(pose.matrix[0, 3]), float(pose.matrix[1, 3]))
         objects, reports, sightings = [], [], []
         for o, t, ps in zip(obs, tracks, site, strict=True):
+            o = self._recent_look(o, t, stamp)
             t.vote(o.role, o.confidence * (2.0 if o.camera_label else 1.0))
             centre, size, yaw = o.box
             fo = FusedObject(
@@ -574,6 +578,23 @@ class Fusion:
                 reports.append(self.reporter.victim(fo, header, new, place.evidence(), place.image))
         msg = FusedObjects(header=header, objects=objects, camera_used=camera_ok, camera_state=state)
         return FrameResult(objects=msg, reports=reports)
+
+    def _recent_look(self, o: Observation, track: Track, stamp: float) -> Observation:
+        """A look lasts: a standing person shape the LiDAR alone reports, whose track the
+        camera looked at closely within ``look_keep_s`` and saw no one on, is an obstacle, as
+        it was on that scan (:meth:`_lidar_only`). Live, the frame budget lets one or two
+        crops run a frame and they take turns (:class:`services.vision.crops.CropTurns`), so a
+        cluster is looked at every few frames, not every one."""
+        if not math.isnan(o.looked):
+            track.look = (stamp, o.looked)
+            return o
+        limit, look = self.params.look_max_score, track.look
+        if (limit is None or look is None or stamp - look[0] > self.params.look_keep_s or look[1] >= limit
+                or o.role != "victim" or o.shape != "person" or o.sources != ["lidar3d"]):
+            return o
+        self.count("persons_a_recent_look_contradicts")
+        return replace(o, label="obstacle", role="obstacle", possible_victim=False, victim_confidence=0.0,
+                       report_obstacle=True, detectability=1.0)
 
     def _sighting(self, o: Observation, fo: FusedObject, site: np.ndarray,
                   robot_xy: tuple[float, float]) -> Sighting:

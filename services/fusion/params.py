@@ -111,6 +111,10 @@ class FusionParams(BaseModel):
     look_min_iou: float = Field(
         default=0.5, gt=0, le=1,
         description="a look belongs to the cluster whose projected image box overlaps it this much")
+    look_keep_s: float = Field(
+        default=1.0, ge=0,
+        description="a look that saw no person holds for the cluster's track this long (sensor time), "
+                    "while the frame budget lets the crops take turns; 0: a scan's own look only, s")
     detect_min_size: float = Field(
         default=0.03, gt=0, le=1,
         description="a person's image box smaller than this share of the image's longer side: "

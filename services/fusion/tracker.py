@@ -31,6 +31,7 @@ class Track:
     reported_state: str | None = None
     pending_state: str | None = None
     pending_hits: int = 0
+    look: tuple[float, float] | None = None  # objects: the camera's last close look (stamp, score)
 
     def vote(self, label: str, weight: float) -> None:
         self.votes[label] = self.votes.get(label, 0.0) + weight

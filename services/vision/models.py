@@ -216,12 +216,18 @@ def install_crops(frames: Frames, side: int, cache_dir: Path | None = None, forc
     person = person_model_path(cache_dir)
     folder = person.parent
     name = crops_int8_name(side)
+    progress = Progress("sarbot models install")
+    progress.stage(1, 3, "rendering frames to calibrate the 8-bit crop model on")
+    images = frames()
+    progress.stage(2, 3, f"quantizing the person model's {side}×{side} crop input ({len(images)} frames)")
     model = yolov8.resize(person.read_bytes(), side, side, batch=True)
-    data = quantize(model, calibration(Detector(model, DetectorConfig(tile_aspect=None)), frames()))
+    data = quantize(model, calibration(Detector(model, DetectorConfig(tile_aspect=None)), images))
+    progress.stage(3, 3, "checking the 8-bit model")
     tmp = folder / f".{name}.tmp"
     tmp.write_bytes(data)
     _check_onnx(tmp, side)
     tmp.replace(folder / name)
+    progress.finish()
     manifest = _read_manifest(folder) or {"files": {}}
     manifest["files"][name] = {"sha256": _sha256(folder / name), "size": (folder / name).stat().st_size}
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=2))

@@ -102,7 +102,7 @@ class Detectors:
         self.crop_input = crop_input
         self.crop_threshold = crop_threshold
         self.model_name = coco.model_name + (f"+{person._name}" if person else "") + (
-            f"+crops:{crops._name}" if crops else "")
+            f"+crops:{crops._name}{'-int8' if crops._int8 else ''}" if crops else "")
 
     def detect(self, image_bgr: np.ndarray, deadline: float | None = None) -> list[Detection]:
         """Every detection of the frame, best first (the COCO model's tiles within

@@ -21,7 +21,8 @@ P = FusionParams()
 
 
 def seen(x: float, y: float, *, person: bool = True, shape: str = "person", height: float = 1.7,
-         distance: float = 5.0, robot_x: float = 0.0, camera: bool = False) -> Sighting:
+         distance: float = 5.0, robot_x: float = 0.0, camera: bool = False,
+         looked: float = math.nan) -> Sighting:
     """One scan's sighting at site (x, y) from a robot at (robot_x, 0)."""
     obj = FusedObject(track_id=1, label=shape if person else "obstacle",
                       role="victim" if person else "obstacle",
@@ -31,7 +32,7 @@ def seen(x: float, y: float, *, person: bool = True, shape: str = "person", heig
     return Sighting(position=np.array([x, y, 0.5]), person=person, camera_agrees=camera,
                     clear_miss=False, sources=obj.sources, shape=shape, height=height,
                     detector_label="person" if camera else None, detector_score=0.8 if camera else None,
-                    distance=distance, robot_xy=(robot_x, 0.0), obj=obj)
+                    distance=distance, robot_xy=(robot_x, 0.0), obj=obj, looked=looked)
 
 
 def states(m: VictimMap, scans: list[list[Sighting]]) -> list[str | None]:
@@ -104,6 +105,28 @@ def test_a_candidate_contradicted_by_recent_views_is_withdrawn_but_a_confirmed_o
     got = states(sure, [[seen(8.0, 0.1, person=False, shape="obstacle")]
                         for _ in range(3 * P.withdraw_window)])
     assert set(got) == {"confirmed"}
+
+
+def test_a_lying_shape_the_camera_looked_at_closely_many_times_and_never_saw_a_person_in_goes() -> None:
+    """Rubble that the LiDAR confirms as a body: one look says little of a body on the
+    floor, ``look_deny_min`` looks that are not person-like withdraw it, confirmed or not;
+    a body that looks person-like in a fifth of them stays."""
+    def scans(score: float | None, every: int = 1) -> list[list[Sighting]]:
+        return [[seen(8.0, 0.0, shape="person_lying", height=0.3, distance=4.0, robot_x=0.1 * k,
+                      looked=math.nan if score is None else (score if k % every == 0 else 0.02))]
+                for k in range(40)]
+
+    rubble = VictimMap(P)
+    got = states(rubble, scans(None)[:12] + scans(0.02))
+    assert got[11] == "confirmed"  # by the LiDAR alone, before the camera looked
+    assert got[11 + P.look_deny_min] == "withdrawn"
+    assert rubble.places[0].looks >= P.look_deny_min and rubble.places[0].look_hits == 0
+    body = VictimMap(P)
+    assert set(states(body, scans(None)[:12] + scans(0.4, every=5))[11:]) == {"confirmed"}
+    boxed = VictimMap(P)  # a person box agreed once: the looks do not undo a confirmation
+    got = states(boxed, [[seen(8.0, 0.0, camera=True)] for _ in range(P.min_hits)]
+                 + [[seen(8.0, 0.0, looked=0.02)] for _ in range(40)])
+    assert set(got[P.min_hits - 1:]) == {"confirmed"}
 
 
 def test_many_person_boxes_from_two_places_confirm_a_body_that_falls_apart_near() -> None:

@@ -607,7 +607,7 @@ class Fusion:
             sources=o.sources, shape=o.shape, height=o.height,
             detector_label=o.label if camera_box else None,
             detector_score=o.confidence if camera_box else None, distance=o.distance,
-            robot_xy=robot_xy, obj=fo, image_box=o.image_box if camera_box else None)
+            robot_xy=robot_xy, obj=fo, image_box=o.image_box if camera_box else None, looked=o.looked)
 
     def _keep_picture(self, place: VictimTrack, sightings: Sequence[Sighting], stamp: float) -> None:
         """Keep the best crop of a person box at the place (box area × score, ``crop_better``

@@ -244,6 +244,13 @@ class FusionParams(BaseModel):
         default=5.0, gt=0, description="a LiDAR-only lying shape is confirmed only once seen this near, m")
     standing_min_height: float = Field(
         default=1.3, gt=0, description="a near LiDAR-only standing shape lower than this is no person, m")
+    look_person_score: float = Field(
+        default=0.25, ge=0, le=1, description="a close look this person-like counts for a victim's place")
+    look_deny_min: int = Field(
+        default=20, ge=1,
+        description="a place the camera looked at closely this often, person-like in under look_deny_share "
+                    "of the looks, is no victim (withdrawn, a confirmed one too unless a person box agreed)")
+    look_deny_share: float = Field(default=0.05, ge=0, le=1, description="see look_deny_min")
     withdraw_window: int = Field(
         default=15, ge=2, le=256, description="a candidate is judged on its last this many sightings")
     withdraw_person_share: float = Field(

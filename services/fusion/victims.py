@@ -80,6 +80,7 @@ class Sighting:
     robot_xy: tuple[float, float]
     obj: FusedObject
     image_box: Box2D | None = None
+    looked: float = math.nan  # the person model's best score on a crop of its cluster (NaN: none)
 
 
 @dataclass
@@ -103,6 +104,8 @@ class VictimTrack:
     sightings: int = 0
     person: int = 0
     camera_agreements: int = 0
+    looks: int = 0  # close looks at its cluster (LiDAR-guided crops that held it)
+    look_hits: int = 0  # of them, person-like (at least look_person_score)
     contradictions: int = 0
     sources: set[str] = field(default_factory=set)
     viewpoints: list[tuple[float, float]] = field(default_factory=list)
@@ -124,6 +127,9 @@ class VictimTrack:
         person = s.person and not s.clear_miss and not too_low
         self.person += person
         self.camera_agreements += s.camera_agrees
+        if not math.isnan(s.looked):
+            self.looks += 1
+            self.look_hits += s.looked >= params.look_person_score
         self.contradictions += not person
         self.recent.append(person)
         if not s.person:
@@ -173,8 +179,11 @@ class VictimTrack:
         confirmed one stays (a body seen from beside it, half out of view, no longer looks
         like one).
         """
-        if self.reported == "confirmed":
+        denied = self.camera_denies(params)
+        if self.reported == "confirmed" and not (denied and self.camera_agreements == 0):
             return "confirmed"
+        if denied:
+            return "withdrawn" if self.reported is not None else None
         near_any = self.nearest_m is not None and self.nearest_m <= params.close_range
         if (self.camera_agreements >= params.confirm_camera_many and near_any
                 and len(self.viewpoints) >= params.confirm_viewpoints
@@ -194,6 +203,14 @@ class VictimTrack:
         if consistent and (camera_sure or by_lidar):
             return "confirmed"
         return "withdrawn" if self.reported == "withdrawn" else "candidate"
+
+    def camera_denies(self, params: FusionParams) -> bool:
+        """The camera looked at the place closely ``look_deny_min`` times or more and it
+        looked person-like (``look_person_score``) in less than ``look_deny_share`` of them.
+        One look says little of a body on the floor (the person model is surest of upright
+        people), many do: on the synthetic site lying people looked person-like in 15–35 %
+        of 20–58 looks, the rubble confirmed as a lying body in 1 of 72."""
+        return self.looks >= params.look_deny_min and self.look_hits < params.look_deny_share * self.looks
 
     def evidence(self) -> VictimEvidence:
         return VictimEvidence(

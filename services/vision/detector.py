@@ -89,6 +89,18 @@ def to_blob(image_bgr: np.ndarray) -> np.ndarray:
     return cv2.dnn.blobFromImage(image_bgr, 1.0 / 255.0, swapRB=True, crop=False)
 
 
+def window_batch(image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]], size: tuple[int, int]
+                 ) -> tuple[np.ndarray, list[Letterbox]]:
+    """The windows (x, y, w, h) of an image letterboxed to ``size`` (rows, columns), as one
+    N×3×H×W batch, with each window's letterbox."""
+    blobs, boxes_lb = [], []
+    for x, y, ww, hh in windows:
+        net_img, lb = letterbox(image_bgr[y : y + hh, x : x + ww], size)
+        blobs.append(to_blob(net_img))
+        boxes_lb.append(lb)
+    return np.concatenate(blobs), boxes_lb
+
+
 def _sigmoid(x: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-x))
 
@@ -389,16 +401,6 @@ class Detector:
         the window: the whole-frame pass sees it)."""
         return self.scan_windows(image_bgr, windows)[0]
 
-    def window_batch(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]]
-                     ) -> tuple[np.ndarray, list[Letterbox]]:
-        """The windows (x, y, w, h) letterboxed to the input, as one N×3×H×W batch."""
-        blobs, boxes_lb = [], []
-        for x, y, ww, hh in windows:
-            net_img, lb = letterbox(image_bgr[y : y + hh, x : x + ww], self.input_hw)
-            blobs.append(to_blob(net_img))
-            boxes_lb.append(lb)
-        return np.concatenate(blobs), boxes_lb
-
     def scan_windows(self, image_bgr: np.ndarray, windows: Sequence[tuple[int, int, int, int]],
                      floor: float | None = None) -> tuple[list[Detection], list[Detection]]:
         """:meth:`detect_windows`, and the same detections down to a score of ``floor`` (none
@@ -407,7 +409,7 @@ class Detector:
         if not windows:
             return [], []
         h, w = image_bgr.shape[:2]
-        batch, boxes_lb = self.window_batch(image_bgr, windows)
+        batch, boxes_lb = window_batch(image_bgr, windows, self.input_hw)
         outs = self.session.run(None, {self.input_name: batch})
         per_window, weak = [], []
         low = None if floor is None else np.minimum(self.thresholds, floor)

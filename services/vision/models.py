@@ -207,7 +207,6 @@ def install_crops(frames: Frames, side: int, cache_dir: Path | None = None, forc
     ``frames()`` (:mod:`services.vision.quantize`), into the person model's folder and
     manifest; returns its path."""
     from services.vision import yolov8
-    from services.vision.detector import Detector, DetectorConfig
     from services.vision.quantize import calibration, quantize
 
     found = crops_int8_path(side, cache_dir)
@@ -221,7 +220,7 @@ def install_crops(frames: Frames, side: int, cache_dir: Path | None = None, forc
     images = frames()
     progress.stage(2, 3, f"quantizing the person model's {side}×{side} crop input ({len(images)} frames)")
     model = yolov8.resize(person.read_bytes(), side, side, batch=True)
-    data = quantize(model, calibration(Detector(model, DetectorConfig(tile_aspect=None)), images))
+    data = quantize(model, calibration(side, images))
     progress.stage(3, 3, "checking the 8-bit model")
     tmp = folder / f".{name}.tmp"
     tmp.write_bytes(data)
@@ -229,7 +228,7 @@ def install_crops(frames: Frames, side: int, cache_dir: Path | None = None, forc
     tmp.replace(folder / name)
     progress.finish()
     manifest = _read_manifest(folder) or {"files": {}}
-    manifest["files"][name] = {"sha256": _sha256(folder / name), "size": (folder / name).stat().st_size}
+    manifest["files"][name] = _entry(folder / name)
     (folder / MANIFEST).write_text(json.dumps(manifest, indent=2))
     return folder / name
 
@@ -249,8 +248,13 @@ def _check_onnx(path: Path, side: int = 416) -> list[tuple[str, tuple[int, ...]]
     return [(o.name, tuple(v.shape)) for o, v in zip(session.get_outputs(), outs, strict=True)]
 
 
+def _entry(path: Path) -> dict[str, Any]:
+    """A file's manifest entry."""
+    return {"sha256": _sha256(path), "size": path.stat().st_size}
+
+
 def _write_manifest(work: Path, **info: Any) -> None:
-    files = {p.name: {"sha256": _sha256(p), "size": p.stat().st_size} for p in sorted(work.iterdir())}
+    files = {p.name: _entry(p) for p in sorted(work.iterdir())}
     (work / MANIFEST).write_text(json.dumps({**info, "files": files}, indent=2))
 
 

@@ -12,7 +12,7 @@ the person model's (:class:`Detectors`).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -35,12 +35,12 @@ class PersonModel:
     """The person model at the input shape each frame's aspect needs."""
 
     def __init__(self, model: Path, config: DetectorConfig, input_height: int = 640,
-                 max_width: int = 2048, crops_int8: Path | None = None) -> None:
-        """``crops_int8``: the crop input in 8 bits (:mod:`services.vision.quantize`),
-        used by :meth:`crop_detector` at its side."""
+                 max_width: int = 2048, crops_int8: Mapping[int, Path] | None = None) -> None:
+        """``crops_int8``: crop side → the crop input in 8 bits at that side
+        (:mod:`services.vision.quantize`), used by :meth:`crop_detector`."""
         self._bytes = model.read_bytes()
         self._name = model.name
-        self._int8 = crops_int8
+        self.int8 = dict(crops_int8 or {})
         self._config = replace(config, label_map={**PERSON_LABELS, **config.label_map},
                                tile_aspect=None, input_size=None)
         self.input_height = input_height
@@ -72,20 +72,11 @@ class PersonModel:
         key = (-side, int(round(threshold * 1e6)))
         if key not in self._detectors:
             config = replace(self._config, score_threshold=threshold)
-            int8 = self._int8 if self._int8 is not None and _side(self._int8) == side else None
+            int8 = self.int8.get(side)
             model = yolov8.resize(self._bytes, side, side, batch=True) if int8 is None else int8.read_bytes()
             name = f"{self._name}@{side}x{side}xN" + ("" if int8 is None else "-int8")
             self._detectors[key] = Detector(model, config, name=name)
         return self._detectors[key]
-
-
-def _side(model: Path) -> int:
-    """The square input side of an ONNX model file (0 if not square and static)."""
-    import onnx
-
-    dims = onnx.load(str(model), load_external_data=False).graph.input[0].type.tensor_type.shape.dim
-    h, w = dims[2].dim_value, dims[3].dim_value
-    return h if h == w else 0
 
 
 class Detectors:
@@ -102,7 +93,7 @@ class Detectors:
         self.crop_input = crop_input
         self.crop_threshold = crop_threshold
         self.model_name = coco.model_name + (f"+{person._name}" if person else "") + (
-            f"+crops:{crops._name}{'-int8' if crops._int8 else ''}" if crops else "")
+            f"+crops:{crops._name}{'-int8' if crops.int8 else ''}" if crops else "")
 
     def detect(self, image_bgr: np.ndarray, deadline: float | None = None) -> list[Detection]:
         """Every detection of the frame, best first (the COCO model's tiles within
@@ -147,7 +138,7 @@ def build(params: VisionParams, coco: Path | None = None, person: Path | None = 
     person = person or person_model_path()
     int8 = crops_int8_in(person.parent, params.crop_input) if params.crops and params.crop_int8 else None
     model = PersonModel(person, params.person_config(), params.person_input_height, params.person_max_width,
-                        int8)
+                        {params.crop_input: int8} if int8 is not None else None)
     if params.crops:
         model.crop_detector(params.crop_input, params.crop_threshold)  # built now, not on frame 1
     return Detectors(detector, model if params.person_model else None,

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from services.vision.detector import Detector
+from services.vision.detector import window_batch
 
 #: A branch's first two convolutions inside the head: ``/model.22/cv2.0/cv2.0.1/...``.
 _BRANCH_BODY = re.compile(r"/cv[23]\.\d+/cv[23]\.\d+\.[01]/")
@@ -65,9 +65,11 @@ def sample_windows(images: Sequence[np.ndarray], per_image: int, min_side: int =
         yield image, windows
 
 
-def calibration(detector: Detector, images: Sequence[np.ndarray], per_image: int = 6) -> list[np.ndarray]:
-    """Batches of random windows of ``images`` (BGR frames), as ``detector`` feeds them."""
-    return [detector.window_batch(image, windows)[0] for image, windows in sample_windows(images, per_image)]
+def calibration(side: int, images: Sequence[np.ndarray], per_image: int = 6) -> list[np.ndarray]:
+    """Batches of random windows of ``images`` (BGR frames), as a ``side``×``side`` crop
+    model is fed them (:meth:`services.vision.detector.Detector.scan_windows`)."""
+    return [window_batch(image, windows, (side, side))[0]
+            for image, windows in sample_windows(images, per_image)]
 
 
 def quantize(model: bytes, samples: Sequence[np.ndarray]) -> bytes:

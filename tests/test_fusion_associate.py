@@ -110,3 +110,21 @@ def test_a_knocked_over_locker_is_no_lying_person() -> None:
 
 def test_sparse_cluster_is_unknown() -> None:
     assert classify(cluster(5, 0, n=5), FusionParams()).label == "unknown"
+
+
+def test_a_cluster_behind_where_a_box_stands() -> None:
+    cal = calibration(cam_height=0.5)
+    plane = Plane(normal=(0.0, 0.0, 1.0), d=0.5)  # floor 0.5 m below base, 1 m below the camera
+    feet_row = H / 2 + F * 1.0 / 2.5  # the box's bottom edge meets the floor 2.5 m ahead
+    boxes = np.array([[300, 50, 340, feet_row], [300, 50, 340, H / 2 - 5]], dtype=float)
+    closest = np.array([[2.4, 0.0, 0.0], [3.3, 0.0, 0.0], [4.4, 0.0, 0.0]])
+    behind = assoc.behind_feet(closest, boxes, cal.P, cal.T_cam_lidar3d, plane, tol_m=1.0, tol_share=0.3)
+    # nearer than the feet, or within 1 m of them: its object; 1.9 m deeper: another one behind it
+    assert behind[:, 0].tolist() == [False, False, True]
+    assert not behind[:, 1].any()  # a bottom edge above the horizon says nothing of depth
+    wide = assoc.behind_feet(closest, boxes, cal.P, cal.T_cam_lidar3d, plane, tol_m=1.0, tol_share=0.8)
+    assert not wide[:, 0].any()  # 0.8 × 2.5 m = 2 m of tolerance
+    assert not assoc.behind_feet(closest, boxes, cal.P, cal.T_cam_lidar3d, None, 1.0, 0.3).any()
+    vetoed = assoc.match(np.array([[300, 50, 340, feet_row]] * 3, dtype=float), np.ones(3, bool), boxes[:1],
+                         min_iou=0.1, centre_weight=0.05, allowed=np.array([[False], [True], [False]]))
+    assert [(m.cluster, m.detection) for m in vetoed] == [(1, 0)]

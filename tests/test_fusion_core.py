@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
+from common.geometry import iou_matrix
 from common.messages import (
     Clusters,
     CompressedImage,
@@ -215,6 +216,28 @@ def test_detections_for_another_image_size(fusion: Fusion) -> None:
     assert r.objects is not None and r.objects.objects[0].sources == ["lidar3d"]
     assert r.objects.camera_state == "size_mismatch" and not r.objects.camera_used
     assert fusion.counters["detections_size_mismatch"] == 1
+
+
+def test_a_person_box_is_hers_not_what_stands_behind_her() -> None:
+    """The synthetic close-pair scene, in small: a person 2.6 m away whose cluster took in
+    the debris pile behind her (wide and low in the image), and rubble 2 m behind her,
+    person-sized, whose image box lies inside hers and overlaps it more."""
+    woman = cluster(2.6, 0.0, size=(0.5, 0.4, 1.7))
+    box = image_box(CAL, woman)  # her feet on the floor 2.6 m away
+    near = cluster(3.6, 0.5, size=(2.2, 1.8, 0.9), cid=0)  # closest point 2.5 m away
+    rubble = cluster(4.6, 0.0, size=(0.7, 0.7, 1.5), z0=-0.3, cid=1)
+    ious = iou_matrix(np.array([image_box(CAL, near), image_box(CAL, rubble)]), np.array([box]))[:, 0]
+    assert ious[1] > ious[0] > FusionParams().min_iou  # IoU alone gives her box to the rubble
+
+    def labelled(params: FusionParams) -> list[tuple[int, str]]:
+        f = Fusion("r1", params, CAL)
+        r = f.fuse(scan3d(1.0, [near, rubble]), detections(1.0, [person(box)]))
+        assert r.objects is not None
+        boxed = [o for o in r.objects.objects if "camera" in o.sources]
+        return sorted((round(o.position_base[0]), o.label) for o in boxed)
+
+    assert labelled(FusionParams()) == [(4, "person")]  # the near cluster (centre 3.6 m) is hers
+    assert labelled(FusionParams(behind_tol_m=5.0)) == [(5, "person")]  # without the depth check
 
 
 def test_camera_only_box_is_placed_on_the_ground(fusion: Fusion) -> None:

@@ -109,11 +109,14 @@ class Match:
 
 
 def match(cluster_boxes: np.ndarray, usable: np.ndarray, det_boxes: np.ndarray, min_iou: float,
-          centre_weight: float) -> list[Match]:
-    """One-to-one cluster ↔ detection pairs with IoU ≥ ``min_iou`` (module docstring)."""
+          centre_weight: float, allowed: np.ndarray | None = None) -> list[Match]:
+    """One-to-one cluster ↔ detection pairs with IoU ≥ ``min_iou`` (module docstring), among
+    the ``allowed`` ones (N×M) if given."""
     if len(cluster_boxes) == 0 or len(det_boxes) == 0 or not usable.any():
         return []
     iou = iou_matrix(cluster_boxes, det_boxes)
+    if allowed is not None:
+        iou = np.where(allowed, iou, 0.0)
     cc = (cluster_boxes[:, :2] + cluster_boxes[:, 2:]) / 2.0
     dc = (det_boxes[:, :2] + det_boxes[:, 2:]) / 2.0
     diag = np.maximum(np.hypot(det_boxes[:, 2] - det_boxes[:, 0], det_boxes[:, 3] - det_boxes[:, 1]), 1.0)
@@ -122,6 +125,29 @@ def match(cluster_boxes: np.ndarray, usable: np.ndarray, det_boxes: np.ndarray, 
     cost = np.where(ok, 1.0 - iou + centre_weight * np.minimum(offset, 1.0), _NO_MATCH)
     rows, cols = linear_sum_assignment(cost)
     return [Match(int(r), int(c), float(iou[r, c])) for r, c in zip(rows, cols, strict=True) if ok[r, c]]
+
+
+def behind_feet(closest: np.ndarray, det_boxes: np.ndarray, P: np.ndarray, t_cam: np.ndarray,
+                plane: Plane | None, tol_m: float, tol_share: float) -> np.ndarray:
+    """N×M: cluster ``i`` lies behind where box ``j`` stands. A box's bottom centre on the
+    ground plane (``plane``, in the clusters' frame; ``t_cam`` maps that frame into the
+    camera's) is the nearest its object can be: hidden feet or a raised object put the
+    bottom edge higher in the image, i.e. farther, never nearer. So a cluster whose closest
+    point (N×3, clusters' frame) is more than ``tol_m`` or ``tol_share`` of that depth
+    (the larger) deeper in the camera is another object behind it. Measured: the whole-
+    frame box of a person standing 2.6 m away matched rubble 4.4 m away, behind her in
+    the image, and became a confirmed victim (the synthetic close-pair scene). All False
+    without a plane, and for a box whose bottom lies above the horizon."""
+    out = np.zeros((len(closest), len(det_boxes)), dtype=bool)
+    if plane is None or not len(closest) or not len(det_boxes):
+        return out
+    n_cam, d_cam = plane_in(plane, invert(t_cam))
+    feet = np.column_stack([(det_boxes[:, 0] + det_boxes[:, 2]) / 2.0, det_boxes[:, 3]])
+    depth = ground_points(feet, P, n_cam, d_cam)[:, 2]  # NaN above the horizon
+    z = (closest @ t_cam[:3, :3].T + t_cam[:3, 3])[:, 2]
+    with np.errstate(invalid="ignore"):
+        out = z[:, None] - depth[None, :] > np.maximum(tol_m, tol_share * depth[None, :])
+    return out
 
 
 def plane_in(plane: Plane, t_frame_target: np.ndarray) -> tuple[np.ndarray, float]:

@@ -284,8 +284,11 @@ class Fusion:
             objs += self.floor_detections(clusters.header.stamp, calib)
         n_yolo = sum(d.label != FLOOR_LABEL for d, _ in objs)
         boxes = np.array([b for _, b in objs]).reshape(-1, 4)
+        closest = np.array([c.closest_point for c in cl], dtype=np.float64).reshape(-1, 3)
+        behind = assoc.behind_feet(closest, boxes[:n_yolo], calib.P, t_cam, clusters.ground,
+                                   p.behind_tol_m, p.behind_tol_share)
         by_cluster = {m.cluster: (m.detection, m.iou) for m in assoc.match(
-            proj.boxes, proj.visible, boxes[:n_yolo], p.min_iou, p.centre_weight)}
+            proj.boxes, proj.visible, boxes[:n_yolo], p.min_iou, p.centre_weight, ~behind)}
         shapes = classify_all(cl, p, self._ranges)
         turn = math.atan2(t_base[1, 0], t_base[0, 0])
         found: list[Observation] = []

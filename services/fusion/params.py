@@ -36,6 +36,11 @@ class FusionParams(BaseModel):
         default=0.05, ge=0, le=1,
         description="paper 000's nearest-to-centre rule: cost per box diagonal of centre offset",
     )
+    behind_tol_m: float = Field(
+        default=1.0, gt=0,
+        description="a cluster whose closest point is this much deeper than where a box's bottom edge "
+                    "meets the ground (or behind_tol_share of that depth) is behind its object: no match, m")
+    behind_tol_share: float = Field(default=0.3, gt=0, description="see behind_tol_m")
     min_depth: float = Field(default=0.1, gt=0, description="camera near plane for projection, m")
     size_tolerance: float = Field(
         default=0.02, ge=0, le=0.5,

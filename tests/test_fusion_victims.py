@@ -22,13 +22,13 @@ P = FusionParams()
 
 def seen(x: float, y: float, *, person: bool = True, shape: str = "person", height: float = 1.7,
          distance: float = 5.0, robot_x: float = 0.0, camera: bool = False,
-         looked: float = math.nan) -> Sighting:
+         looked: float = math.nan, size: tuple[float, float] = (0.5, 0.4)) -> Sighting:
     """One scan's sighting at site (x, y) from a robot at (robot_x, 0)."""
     obj = FusedObject(track_id=1, label=shape if person else "obstacle",
                       role="victim" if person else "obstacle",
                       sources=["camera", "lidar3d"] if camera else ["lidar3d"], confidence=0.8,
                       position_base=(distance, 0.0, 0.0), position_site=(x, y, 0.5), distance=distance,
-                      box_center=(x, y, 0.5), box_size=(0.5, 0.4, height))
+                      box_center=(x, y, 0.5), box_size=(*size, height))
     return Sighting(position=np.array([x, y, 0.5]), person=person, camera_agrees=camera,
                     clear_miss=False, sources=obj.sources, shape=shape, height=height,
                     detector_label="person" if camera else None, detector_score=0.8 if camera else None,
@@ -69,6 +69,24 @@ def test_a_person_box_with_a_cluster_behind_it_confirms_at_once() -> None:
     e = m.places[0].evidence()
     assert e.camera_agreements == P.confirm_camera_hits + 1 and e.sources == ["camera", "lidar3d"]
     assert e.detector_label == "person" and e.detector_score == pytest.approx(0.8)
+
+
+def test_pieces_of_a_lying_body_seen_close_do_not_count_against_it() -> None:
+    """upright-furniture at night, in small: a body seen lying from 7 m, then, within
+    ``lying_close_range``, as a 0.7 m piece (the rest out of the LiDAR's view) in every
+    other scan. A long flat box there (a knocked-over locker's 0.5 m high side) still
+    contradicts it."""
+    def approach(other: Sighting) -> list[str | None]:
+        far = [[seen(9.6, 0.0, shape="person_lying", height=0.25, distance=7.0, robot_x=0.1 * k,
+                     size=(1.7, 0.5))] for k in range(12)]
+        near = [[seen(9.6, 0.0, shape="person_lying", height=0.25, distance=4.5 - 0.1 * k,
+                      robot_x=5.0 + 0.1 * k, size=(1.7, 0.5))] if k % 2 else [other] for k in range(30)]
+        return states(VictimMap(P), far + [[other]] * 8 + near)
+
+    piece = seen(9.6, 0.0, person=False, shape="obstacle", height=0.2, distance=4.0, size=(0.7, 0.4))
+    assert approach(piece)[-1] == "confirmed"
+    box = seen(9.6, 0.0, person=False, shape="obstacle", height=0.5, distance=4.0, size=(1.7, 0.5))
+    assert "confirmed" not in approach(box)
 
 
 def test_far_sightings_alone_never_confirm() -> None:

@@ -107,6 +107,7 @@ class VictimTrack:
     looks: int = 0  # close looks at its cluster (LiDAR-guided crops that held it)
     look_hits: int = 0  # of them, person-like (at least look_person_score)
     contradictions: int = 0
+    fragments: int = 0  # sightings of a piece of the body lying there (:meth:`fragment`)
     sources: set[str] = field(default_factory=set)
     viewpoints: list[tuple[float, float]] = field(default_factory=list)
     recent: deque[bool] = field(default_factory=lambda: deque(maxlen=RECENT_KEPT))
@@ -120,7 +121,12 @@ class VictimTrack:
     last: FusedObject | None = None  # the latest person sighting's object
 
     def add(self, s: Sighting, params: FusionParams) -> None:
-        """Count one scan's sighting of the place."""
+        """Count one scan's sighting of the place. At a lying body's place, a floor-level
+        obstacle shorter than a body is a piece of it, as the robot comes close and part
+        of the body leaves the LiDAR's view: it neither agrees nor contradicts."""
+        if self.fragment(s, params):
+            self.fragments += 1
+            return
         self.sightings += 1
         too_low = (s.shape == "person" and not s.camera_agrees and s.distance <= params.close_range
                    and s.height < params.standing_min_height)
@@ -147,6 +153,12 @@ class VictimTrack:
             self.detector_label, self.detector_score = s.detector_label, s.detector_score
         if all(math.dist(s.robot_xy, v) >= params.viewpoint_spacing for v in self.viewpoints):
             self.viewpoints.append(s.robot_xy)
+
+    def fragment(self, s: Sighting, params: FusionParams) -> bool:
+        """``s`` saw a floor-level piece shorter than a body where a body lies (see :meth:`add`)."""
+        short = max(s.obj.box_size[:2]) < params.lying_min_length
+        return (self.shape == "person_lying" and not s.person and s.shape == "obstacle" and not s.clear_miss
+                and 0.0 < s.height <= params.lying_max_height and short)
 
     def share(self) -> float:
         return self.person / self.sightings if self.sightings else 0.0

@@ -138,16 +138,20 @@ def behind_feet(closest: np.ndarray, det_boxes: np.ndarray, P: np.ndarray, t_cam
     frame box of a person standing 2.6 m away matched rubble 4.4 m away, behind her in
     the image, and became a confirmed victim (the synthetic close-pair scene). All False
     without a plane, and for a box whose bottom lies above the horizon."""
-    out = np.zeros((len(closest), len(det_boxes)), dtype=bool)
     if plane is None or not len(closest) or not len(det_boxes):
-        return out
-    n_cam, d_cam = plane_in(plane, invert(t_cam))
-    feet = np.column_stack([(det_boxes[:, 0] + det_boxes[:, 2]) / 2.0, det_boxes[:, 3]])
-    depth = ground_points(feet, P, n_cam, d_cam)[:, 2]  # NaN above the horizon
+        return np.zeros((len(closest), len(det_boxes)), dtype=bool)
+    depth = feet_on_ground(det_boxes, P, t_cam, plane)[:, 2]  # NaN above the horizon
     z = (closest @ t_cam[:3, :3].T + t_cam[:3, 3])[:, 2]
     with np.errstate(invalid="ignore"):
-        out = z[:, None] - depth[None, :] > np.maximum(tol_m, tol_share * depth[None, :])
-    return out
+        return np.asarray(z[:, None] - depth[None, :] > np.maximum(tol_m, tol_share * depth[None, :]))
+
+
+def feet_on_ground(det_boxes: np.ndarray, P: np.ndarray, t_cam: np.ndarray, plane: Plane) -> np.ndarray:
+    """K×3, camera frame: where each box's bottom centre meets the ground ``plane`` (given in
+    the frame ``t_cam`` maps into the camera's); NaN above the horizon (:func:`ground_points`)."""
+    n_cam, d_cam = plane_in(plane, invert(t_cam))
+    feet = np.column_stack([(det_boxes[:, 0] + det_boxes[:, 2]) / 2.0, det_boxes[:, 3]])
+    return ground_points(feet, P, n_cam, d_cam)
 
 
 def plane_in(plane: Plane, t_frame_target: np.ndarray) -> tuple[np.ndarray, float]:

@@ -483,12 +483,10 @@ class Fusion:
             return []
         t_base = assoc.t_base_from(calib, clusters.header.frame_id)
         t_cam = assoc.t_cam_from(calib, clusters.header.frame_id)
-        n_cam, d_cam = assoc.plane_in(clusters.ground, invert(t_cam))
-        feet = np.column_stack([(boxes[:, 0] + boxes[:, 2]) / 2.0, boxes[:, 3]])
-        on_ground = assoc.ground_points(feet, calib.P, n_cam, d_cam)
+        on_ground = assoc.feet_on_ground(boxes, calib.P, t_cam, clusters.ground)
         t_base_cam = t_base @ invert(t_cam)
         cam_origin = t_base_cam[:3, 3]
-        n_base = t_base_cam[:3, :3] @ n_cam
+        n_base = t_base_cam[:3, :3] @ assoc.plane_in(clusters.ground, invert(t_cam))[0]
         out = []
         for d, box, x in zip(dets, boxes, on_ground, strict=True):
             if not np.isfinite(x).all():

@@ -107,7 +107,6 @@ class VictimTrack:
     looks: int = 0  # close looks at its cluster (LiDAR-guided crops that held it)
     look_hits: int = 0  # of them, person-like (at least look_person_score)
     contradictions: int = 0
-    fragments: int = 0  # sightings of a piece of the body lying there (:meth:`fragment`)
     sources: set[str] = field(default_factory=set)
     viewpoints: list[tuple[float, float]] = field(default_factory=list)
     recent: deque[bool] = field(default_factory=lambda: deque(maxlen=RECENT_KEPT))
@@ -125,7 +124,6 @@ class VictimTrack:
         obstacle shorter than a body is a piece of it, as the robot comes close and part
         of the body leaves the LiDAR's view: it neither agrees nor contradicts."""
         if self.fragment(s, params):
-            self.fragments += 1
             return
         self.sightings += 1
         too_low = (s.shape == "person" and not s.camera_agrees and s.distance <= params.close_range
